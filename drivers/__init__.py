@@ -1,0 +1,1 @@
+"""Device roles as protocols, their real implementations, and the registry that picks one."""

@@ -1,0 +1,1 @@
+"""The capnav service and its command line."""

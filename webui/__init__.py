@@ -1,0 +1,1 @@
+"""The physician's browser UI, served by the daemon."""
