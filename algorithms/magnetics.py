@@ -219,3 +219,51 @@ def dipole_dipole_wrench(
     return force_on_dipole(G, np.asarray(target_moment, dtype=float)), torque_on_dipole(
         B, np.asarray(target_moment, dtype=float)
     )
+
+
+def field_and_force_at_point(
+    r: tuple[float, float, float],
+    source_moment: tuple[float, float, float],
+    target_moment: tuple[float, float, float],
+) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """Field and force of one dipole on another, in plain floats: the physics' hot path.
+
+    The same equations as :func:`dipole_field` and :func:`dipole_dipole_wrench`, written for a
+    single pair without numpy, because a simulation step evaluates one pair hundreds of times a
+    second and numpy's per-call overhead would dominate. The tests hold the two forms equal.
+
+    F = 3k/|r|⁴ [m_s(r̂·m_t) + m_t(r̂·m_s) + r̂(m_s·m_t) − 5 r̂(r̂·m_s)(r̂·m_t)].
+
+    Parameters
+    ----------
+    r : tuple of 3 floats
+        Displacement from the source dipole to the target dipole, m (must be non-zero).
+    source_moment, target_moment : tuple of 3 floats
+        Moments, A·m².
+
+    Returns
+    -------
+    field : tuple of 3 floats
+        Source field at the target, T.
+    force : tuple of 3 floats
+        Force on the target, N.
+    """
+    rx, ry, rz = r
+    ax, ay, az = source_moment
+    cx, cy, cz = target_moment
+    d2 = rx * rx + ry * ry + rz * rz
+    d = d2**0.5
+    ux, uy, uz = rx / d, ry / d, rz / d
+    ua = ux * ax + uy * ay + uz * az
+    uc = ux * cx + uy * cy + uz * cz
+    ac = ax * cx + ay * cy + az * cz
+    kb = K_DIPOLE / (d2 * d)
+    field = (kb * (3.0 * ua * ux - ax), kb * (3.0 * ua * uy - ay), kb * (3.0 * ua * uz - az))
+    kf = 3.0 * K_DIPOLE / (d2 * d2)
+    radial = ac - 5.0 * ua * uc
+    force = (
+        kf * (ax * uc + cx * ua + ux * radial),
+        kf * (ay * uc + cy * ua + uy * radial),
+        kf * (az * uc + cz * ua + uz * radial),
+    )
+    return field, force

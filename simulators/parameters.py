@@ -182,6 +182,10 @@ class SensorParams:
     """[S] AK8963 16-bit output: 0.15 µT/LSB."""
     full_scale_uT: float = 4912.0
     """[S] AK8963 range ±4912 µT; beyond it the HOFL flag is set."""
+    max_counts: int = 32760
+    """[S] AK8963 16-bit output range: each axis reads −32760…32760 counts (RM-MPU-9250A-00
+    p. 50, ref peers_protocols §2c). At 0.15 µT/LSB that is ±4914 µT, just past the 4912 µT
+    overflow sum, so a clipped axis always comes with the overflow flag."""
     noise_uT: float = 0.5
     """[A] white noise per axis (ref §2.1: 0.3–0.6 µT, 2–4 LSB)."""
     gain_error_pct: float = 0.5
@@ -200,7 +204,8 @@ class SensorParams:
     """[A] time to read all sensors once: 10 buses × 8 sensors at ~1 ms per 7-byte read, so
     sensors are sampled at different moments within each 10 ms frame."""
     sample_jitter_s: float = 1.0e-4
-    """[A] random jitter of each sensor's sample instant."""
+    """[A] random jitter of each sensor's sample instant: σ of a half-normal delay (a read
+    never starts early), capped at half the slot spacing so reads on a bus keep their order."""
     dead: tuple[int, ...] = ()
     """Sensors that return nothing (flagged dead)."""
     stuck: tuple[int, ...] = ()
@@ -255,6 +260,12 @@ class MotorParams:
     """[A] bandwidth of the motor's own position loop."""
     encoder_lsb_deg: float = 0.01
     """[S] multi-turn angle unit of 0.01°/LSB (RMD protocol, command 0x92)."""
+    coast_time_constant_s: float = 0.5
+    """[A] time constant of the speed decay with the torque off (0x80): bearing and seal drag
+    on the magnet's 1.3e-4 kg·m² (2/5 · 0.5 kg · (25 mm)²) plus the rotor."""
+    stream_window_s: float = 0.05
+    """[A] position set-points less than this apart count as one stream, whose slope the
+    drive feeds forward (a servo drive's velocity feed-forward); 5 missed 100 Hz commands."""
 
 
 @dataclass(frozen=True)

@@ -132,3 +132,14 @@ def test_torque_is_minus_the_energy_derivative_under_rotation() -> None:
 def test_singular_point_is_not_a_finite_made_up_value() -> None:
     B = magnetics.dipole_field(np.zeros(3), np.array([1.0, 0.0, 0.0]))
     assert not np.all(np.isfinite(B))
+
+
+def test_scalar_hot_path_equals_the_vectorised_kernels() -> None:
+    rng = np.random.default_rng(RNG_SEED + 4)
+    for _ in range(50):
+        p_a, p_c = rng.normal(size=3) * 0.1 + [0, 0, 0.25], rng.normal(size=3) * 0.05
+        m_a, m_c = rng.normal(size=3) * 40.0, rng.normal(size=3)
+        field, force = magnetics.field_and_force_at_point(tuple(p_c - p_a), tuple(m_a), tuple(m_c))
+        expected_force, _ = magnetics.dipole_dipole_wrench(p_c, m_c, p_a, m_a)
+        np.testing.assert_allclose(field, magnetics.dipole_field(p_c - p_a, m_a), rtol=1e-12)
+        np.testing.assert_allclose(force, expected_force, rtol=1e-10, atol=1e-16)

@@ -1,0 +1,1 @@
+"""Sub-commands of ``capnav``; each module has ``register(subparsers)`` and a ``run(args)``."""

@@ -1,0 +1,95 @@
+"""``capnav bench``: measurements (not pass/fail tests) whose figures go to BENCHMARKS.md."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+from pathlib import Path
+from typing import Any
+
+from drivers.clock import perf_seconds
+from simulators.environments import load_scenario
+from simulators.oracle import OracleController
+from simulators.world import Actuation, World
+
+
+def register(commands: Any) -> None:
+    parser = commands.add_parser("bench", help="measure speed and accuracy figures")
+    parser.add_argument("target", choices=["sim"], help="what to measure")
+    parser.add_argument("--json", type=Path, default=None, metavar="OUT.json")
+    parser.add_argument("--scenario", default="tube-no2", help="for sim: the scenario to run")
+    parser.add_argument("--seconds", type=float, default=60.0, help="for sim: simulated seconds")
+    parser.set_defaults(run=run)
+
+
+def machine() -> dict[str, Any]:
+    """The machine the figures were taken on."""
+    return {
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+    }
+
+
+def bench_sim(scenario_name: str, seconds: float) -> dict[str, Any]:
+    """Real-time factor of the world with the full error model and 100 Hz sensor frames.
+
+    The RRMA oracle drives the actuator, so the arm, the motor, the rolling capsule and the
+    sensor sweep are all busy. Single process, single thread (numpy on 3-vectors and 80-sensor
+    arrays does not use BLAS threads).
+    """
+    if not seconds > 0:
+        raise ValueError(f"--seconds: expected a positive number, got {seconds}")
+    scenario = load_scenario(scenario_name)
+    world = World(scenario, Actuation.RRMA, seed=1)
+    controller = OracleController(world, Actuation.RRMA)
+    frames = 0
+    start = perf_seconds()
+    t_next = 0.0
+    while world.t_s < seconds:
+        controller.update()
+        t_next += controller.period_s
+        frames += len(world.advance_to(t_next, frames=True))
+    wall = perf_seconds() - start
+
+    # Per-part costs, measured on the same world afterwards.
+    step_times = []
+    for _ in range(2000):
+        t0 = perf_seconds()
+        world.step()
+        step_times.append(perf_seconds() - t0)
+    frame_times = []
+    for _ in range(300):
+        t0 = perf_seconds()
+        world._measure(world.t_s - 0.02)
+        frame_times.append(perf_seconds() - t0)
+    return {
+        "schema": "capnav.bench.sim/1",
+        "scenario": scenario.name,
+        "actuation": "rrma",
+        "sim_s": round(world.t_s, 3),
+        "wall_s": round(wall, 3),
+        "rtf": round(world.t_s / wall, 1),
+        "frames": frames,
+        "frame_rate_hz": round(frames / world.t_s, 1),
+        "physics_rate_hz": round(1.0 / world.dt_s, 1),
+        "physics_step_us_median": round(statistics.median(step_times) * 1e6, 1),
+        "frame_us_median": round(statistics.median(frame_times) * 1e6, 1),
+        "capsule_distance_mm": round(world.capsule.s_m * 1e3, 1),
+        "machine": machine(),
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    result = bench_sim(args.scenario, args.seconds)
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.json is not None:
+        args.json.write_text(text + "\n", encoding="utf-8")
+    print(f"rtf {result['rtf']}x real time", file=sys.stderr)
+    return 0

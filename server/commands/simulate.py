@@ -1,0 +1,136 @@
+"""``capnav simulate``: run the simulated world under the ground-truth (oracle) controller."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from server.commands.liveview import LiveView
+from server.commands.progress import ProgressBar
+from simulators.clock import SimClock
+from simulators.environments import builtin_scenarios, load_scenario
+from simulators.oracle import OracleRun, run_oracle, time_limit_for
+from simulators.world import Actuation, World
+
+
+def register(commands: Any) -> None:
+    parser = commands.add_parser(
+        "simulate",
+        help="run the simulated world with a ground-truth propulsion controller",
+        description=(
+            "Run one insertion in the simulated world. With --oracle the actuator is driven from "
+            "the true capsule pose (no localization), to judge the physics on its own. "
+            f"Built-in scenarios: {', '.join(builtin_scenarios())}."
+        ),
+    )
+    parser.add_argument("--scenario", required=True, help="a built-in name or a scenario JSON file")
+    parser.add_argument("--actuation", choices=[a.value for a in Actuation], default="rrma")
+    parser.add_argument(
+        "--oracle",
+        action="store_true",
+        help="drive from the true capsule pose (required until localization exists)",
+    )
+    parser.add_argument(
+        "--seed", type=int, default=0, help="fixes the station's errors and the tissue"
+    )
+    parser.add_argument(
+        "--time-limit", type=float, default=None, metavar="S", help="simulated seconds"
+    )
+    parser.add_argument(
+        "--plot", type=Path, default=None, metavar="FILE.png", help="save a plot of the run"
+    )
+    parser.add_argument(
+        "--json", type=Path, default=None, metavar="OUT.json", help="write the summary"
+    )
+    parser.add_argument("--live", action="store_true", help="show the run live in the terminal")
+    parser.add_argument(
+        "--pace", type=float, default=1.0, help="with --live: simulated seconds per real second"
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if not args.oracle:
+        raise ValueError("--oracle is required: the navigator with localization is not built yet")
+    if args.pace <= 0 or not math.isfinite(args.pace):
+        raise ValueError(f"--pace: expected a positive number, got {args.pace}")
+    if args.time_limit is not None and not args.time_limit > 0:
+        raise ValueError(f"--time-limit: expected a positive number, got {args.time_limit}")
+    scenario = load_scenario(args.scenario)
+    actuation = Actuation(args.actuation)
+    world = World(scenario, actuation, seed=args.seed)
+    limit = (
+        args.time_limit if args.time_limit is not None else time_limit_for(scenario.tube.length_m)
+    )
+
+    progress = ProgressBar(
+        f"{scenario.name} {actuation.value}", enabled=not args.quiet and not args.live
+    )
+    live = LiveView(scenario.tube) if args.live else None
+    clock = SimClock(pace=args.pace) if args.live else None
+    last_drawn = [-math.inf]
+
+    def on_tick(w: World) -> None:
+        s = w.capsule.s_m
+        if clock is not None and live is not None:
+            clock.wait_until(w.t_s)
+            if w.t_s - last_drawn[0] >= 0.1:
+                last_drawn[0] = w.t_s
+                live.draw(w)
+        progress.update(
+            s / scenario.tube.length_m,
+            f"s={s * 1e3:6.1f}/{scenario.tube.length_m * 1e3:.0f} mm t={w.t_s:6.1f} s",
+        )
+
+    result = run_oracle(world, actuation, time_limit_s=limit, on_tick=on_tick)
+    progress.close()
+    if live is not None:
+        live.close()
+    summary = summarise(result)
+    print(format_summary(summary))
+    if args.json is not None:
+        args.json.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    if args.plot is not None:
+        from server.commands.plots import plot_oracle_run
+
+        plot_oracle_run(result, scenario.tube, args.plot)
+        print(f"plot: {args.plot}", file=sys.stderr)
+    return 0
+
+
+def summarise(result: OracleRun) -> dict[str, Any]:
+    """The run's figures as a JSON-able dict (SI names carry their units)."""
+    return {
+        "schema": "capnav.simulate/1",
+        "scenario": result.scenario,
+        "actuation": result.actuation,
+        "seed": result.seed,
+        "reached_end": result.reached_end,
+        "stalled": result.stalled,
+        "time_s": round(result.time_s, 3),
+        "length_mm": round(result.length_m * 1e3, 1),
+        "distance_mm": round(result.distance_m * 1e3, 1),
+        "speed_mm_s": round(result.speed_mm_s, 3),
+        "max_twist_deg": round(math.degrees(result.max_twist_rad), 1),
+        "final_twist_deg": round(math.degrees(result.final_twist_rad), 1),
+    }
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    outcome = (
+        "reached the end"
+        if summary["reached_end"]
+        else ("stalled" if summary["stalled"] else "ran out of time")
+    )
+    return (
+        f"{summary['scenario']} / {summary['actuation']} / seed {summary['seed']}: {outcome}\n"
+        f"  time {summary['time_s']:.1f} s, covered {summary['distance_mm']:.1f} of "
+        f"{summary['length_mm']:.1f} mm, average speed {summary['speed_mm_s']:.2f} mm/s\n"
+        f"  tissue twist: max {summary['max_twist_deg']:.0f} deg, "
+        f"final {summary['final_twist_deg']:.0f} deg"
+    )

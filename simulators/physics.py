@@ -1,0 +1,416 @@
+"""The capsule in the lumen: translation along it, roll about its axis, and wall contact.
+
+Model (parameters and their sources in :mod:`simulators.parameters`):
+
+- **Kinematics.** The capsule's axis follows the lumen. Its centre is the centreline point at
+  arc length ``s`` plus a transverse offset: it rests against the wall in the direction of the
+  net transverse load (gravity, buoyancy and the magnetic pull), as far as the clearance
+  (lumen radius − capsule radius) allows. It rolls about its axis by ``roll``, measured from
+  the tube's rotation-minimising ``normal`` toward its ``binormal``; the ring's moment, which
+  is ⟂ the axis, points along ``roll``.
+- **Loads.** The wall load N is the transverse load, plus the tissue's hoop load where the
+  capsule opens a collapsed lumen, plus haustral folds (Gaussian bumps of extra load, drawn
+  per seed), plus the bend load where the rigid capsule's chord does not fit a tight bend,
+  plus the load of tissue twist wound in by rolling (malrotation).
+- **Friction.** Coulomb friction µN opposes the slip velocity at the contact, which has an
+  axial part (the capsule's speed v) and a tangential part (its roll rate times its radius,
+  less the part of the roll the gripped tissue follows). Rolling therefore turns the axial
+  friction into µN·v/√(v² + (ωR)²) (ref §4). A threaded capsule also has a screw coupling to
+  the wall that pushes it toward the screw speed ω·pitch/2π.
+- **Integration.** A velocity-level (Moreau) time step: the new axial speed and roll rate
+  minimise the kinetic-energy metric subject to the friction disc, which gives exact sticking
+  below the friction threshold and is stable for any step. The magnetic roll stiffness is
+  taken implicitly (linearised), so the roll does not ring at the 2 ms step. The capsule can
+  fall out of step: nothing forces it to follow the field except the magnetic torque.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from algorithms.constants import GRAVITY_M_S2
+from algorithms.magnetics import field_and_force_at_point
+from simulators.environments import Tube
+from simulators.parameters import PhysicsParams
+
+_WATER_DENSITY_KG_M3 = 1000.0
+_SOFT_TRANSVERSE_N = 1e-3
+"""Transverse load below which the capsule is not pushed fully against the wall; keeps the
+offset continuous when the load turns through zero."""
+
+
+@dataclass(frozen=True)
+class Fold:
+    """A haustral fold: extra wall load ``load_N`` at ``s_m``, Gaussian of σ ``width_m``."""
+
+    s_m: float
+    load_N: float
+    width_m: float
+
+
+@dataclass
+class CapsuleState:
+    """Everything the physics knows about the capsule at one instant (world frame, SI)."""
+
+    t_s: float
+    s_m: float
+    speed_m_s: float
+    """Axial speed along increasing ``s``."""
+    roll_rad: float
+    roll_rate_rad_s: float
+    twist_rad: float
+    """Tissue twist wound in by the capsule's roll (0 in a rigid tube)."""
+    position: np.ndarray
+    axis: np.ndarray
+    """Unit capsule axis, the lumen tangent (direction of increasing ``s``)."""
+    moment_dir: np.ndarray
+    """Unit direction of the ring's moment (⟂ ``axis``)."""
+
+
+@dataclass
+class ContactReport:
+    """The loads of the last step, for tests, plots and the summary."""
+
+    wall_load_N: float = 0.0
+    axial_friction_N: float = 0.0
+    magnetic_force_N: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    magnetic_axial_torque_Nm: float = 0.0
+    axial_drive_N: float = 0.0
+    """Axial load other than friction, drag and thread: magnetic, gravity, peristalsis, extra."""
+    sticking: bool = False
+
+
+def draw_folds(length_m: float, params: PhysicsParams, rng: np.random.Generator) -> list[Fold]:
+    """Haustral folds along a lumen of ``length_m``, drawn once per seed.
+
+    Spacing is uniform within ±30 % of ``fold_spacing_mm`` [A]; loads are log-normal with mean
+    ``fold_load_N`` and relative spread ``fold_load_spread``.
+    """
+    if params.fold_spacing_mm <= 0.0 or params.fold_load_N <= 0.0:
+        return []
+    spacing = params.fold_spacing_mm * 1e-3
+    sigma = math.sqrt(math.log1p(params.fold_load_spread**2))
+    mu = math.log(params.fold_load_N) - 0.5 * sigma * sigma
+    folds = []
+    s = spacing * rng.uniform(0.5, 1.0)
+    while s < length_m - 0.5 * spacing:
+        folds.append(Fold(s, float(rng.lognormal(mu, sigma)), params.fold_width_mm * 1e-3))
+        s += spacing * rng.uniform(0.7, 1.3)
+    return folds
+
+
+class PeristalsisSource:
+    """Peristaltic pulses: Poisson arrivals, half-sine pushes toward the start of the lumen.
+
+    In the colon, peristalsis carries content toward the anus, where insertion starts, so the
+    pulses oppose insertion [A]. Rate, amplitudes and duration are in :class:`PhysicsParams`.
+    """
+
+    def __init__(self, params: PhysicsParams, rng: np.random.Generator) -> None:
+        self._rate_hz = params.peristalsis_rate_per_min / 60.0
+        self._low_N, self._high_N = (f * 1e-3 for f in params.peristalsis_force_mN)
+        self._duration_s = params.peristalsis_duration_s
+        self._rng = rng
+        self._next_s = (
+            float(rng.exponential(1.0 / self._rate_hz)) if self._rate_hz > 0 else math.inf
+        )
+        self._start_s = -math.inf
+        self._amplitude_N = 0.0
+
+    def axial_force(self, t_s: float) -> float:
+        """Axial force at ``t_s``, N (negative: toward s = 0). Call with increasing ``t_s``."""
+        if t_s >= self._next_s:
+            self._start_s = self._next_s
+            self._amplitude_N = float(self._rng.uniform(self._low_N, self._high_N))
+            self._next_s += self._duration_s + float(self._rng.exponential(1.0 / self._rate_hz))
+        phase = (t_s - self._start_s) / self._duration_s
+        if 0.0 <= phase <= 1.0:
+            return -self._amplitude_N * math.sin(math.pi * phase)
+        return 0.0
+
+
+class CapsulePhysics:
+    """The capsule in one tube, stepped with :meth:`step`.
+
+    Parameters
+    ----------
+    tube : Tube
+        The lumen.
+    params : PhysicsParams
+        Capsule, contact and tissue parameters.
+    threaded : bool
+        Whether the capsule carries the helical thread (CRMA's capsule).
+    rng : numpy.random.Generator
+        Draws the folds and the peristalsis; a seed fixes the environment.
+    s0_m : float
+        Starting arc length.
+    """
+
+    def __init__(
+        self,
+        tube: Tube,
+        params: PhysicsParams,
+        threaded: bool,
+        rng: np.random.Generator,
+        s0_m: float = 0.0,
+    ) -> None:
+        if not 0.0 <= params.twist_transfer < 1.0:
+            raise ValueError(
+                f"twist_transfer: expected a fraction in [0, 1), got {params.twist_transfer}"
+            )
+        self.tube = tube
+        self.params = params
+        self.threaded = threaded
+        self.folds = draw_folds(tube.length_m, params, rng)
+        self._fold_s = np.array([f.s_m for f in self.folds])
+        self._fold_load = np.array([f.load_N for f in self.folds])
+        self._fold_width = params.fold_width_mm * 1e-3
+        self._peristalsis = PeristalsisSource(params, rng) if params.peristalsis else None
+
+        self.mass_kg = params.capsule_mass_g * 1e-3
+        self.inertia_kgm2 = params.roll_inertia_kgm2
+        self.radius_m = params.capsule_radius_mm * 1e-3
+        self.length_m = params.capsule_length_mm * 1e-3
+        self.moment_Am2 = params.capsule_moment_Am2
+        self._pitch_per_rad = params.thread_pitch_mm * 1e-3 / (2.0 * math.pi)
+        # Net weight: gravity less the buoyancy of the immersed fraction, N (acts along −z).
+        buoyancy = params.buoyancy_fraction * _WATER_DENSITY_KG_M3 * params.capsule_volume_m3
+        self._net_weight_N = (self.mass_kg - buoyancy) * GRAVITY_M_S2
+
+        self.t_s = 0.0
+        self.s_m = float(np.clip(s0_m, 0.0, tube.length_m))
+        self.speed_m_s = 0.0
+        self.roll_rad = 0.0
+        self.roll_rate_rad_s = 0.0
+        self.twist_rad = 0.0
+        self.max_abs_twist_rad = 0.0
+        self._offset = np.zeros(3)
+        self.contact = ContactReport()
+
+    # ------------------------------------------------------------------ geometry
+    def state(self) -> CapsuleState:
+        """The capsule's pose and rates now."""
+        sample = self.tube.sample(self.s_m)
+        c, sn = math.cos(self.roll_rad), math.sin(self.roll_rad)
+        return CapsuleState(
+            t_s=self.t_s,
+            s_m=self.s_m,
+            speed_m_s=self.speed_m_s,
+            roll_rad=self.roll_rad,
+            roll_rate_rad_s=self.roll_rate_rad_s,
+            twist_rad=self.twist_rad,
+            position=sample.point + self._offset,
+            axis=sample.tangent.copy(),
+            moment_dir=c * sample.normal + sn * sample.binormal,
+        )
+
+    def fold_load_N(self, s_m: float) -> float:
+        """Extra wall load of the haustral folds at ``s_m``, N."""
+        if self._fold_s.size == 0:
+            return 0.0
+        z = (s_m - self._fold_s) / self._fold_width
+        return float(np.dot(self._fold_load, np.exp(-0.5 * z * z)))
+
+    def bend_load_N(self, curvature_1_m: float, clearance_m: float) -> float:
+        """Wall load where the rigid capsule's chord sagitta L²κ/8 exceeds the clearance, N."""
+        interference = self.length_m**2 * curvature_1_m / 8.0 - clearance_m
+        if interference <= 0.0:
+            return 0.0
+        width = self.params.bend_transition_mm * 1e-3
+        # A quadratic fade-in over ``width`` keeps the load's slope continuous at contact.
+        if interference < width:
+            smooth = interference * interference / (2.0 * width)
+        else:
+            smooth = interference - 0.5 * width
+        return self.params.bend_stiffness_N_per_m * smooth
+
+    # ------------------------------------------------------------------ dynamics
+    def step(
+        self,
+        dt_s: float,
+        actuator_center: np.ndarray | None,
+        actuator_moment: np.ndarray | None,
+        extra_force_N: np.ndarray | None = None,
+        extra_axial_torque_Nm: float = 0.0,
+    ) -> None:
+        """Advance by ``dt_s`` under the actuator's field (``None``: no actuator).
+
+        ``extra_force_N`` (world frame) and ``extra_axial_torque_Nm`` are loads for tests and
+        disturbances beyond the modelled ones.
+        """
+        p = self.params
+        sample = self.tube.sample(self.s_m)
+        t, n, b = sample.tangent, sample.normal, sample.binormal
+        cr, sr = math.cos(self.roll_rad), math.sin(self.roll_rad)
+        m_dir = cr * n + sr * b
+        position = sample.point + self._offset
+
+        force = np.array([0.0, 0.0, -self._net_weight_N])
+        if extra_force_N is not None:
+            force = force + extra_force_N
+        torque_axial = extra_axial_torque_Nm
+        roll_stiffness = 0.0  # dτ_axial/dφ, N·m/rad
+        magnetic_force = np.zeros(3)
+        magnetic_torque = 0.0
+        if actuator_center is not None and actuator_moment is not None:
+            moment = self.moment_Am2 * m_dir
+            r = position - actuator_center
+            B, F = field_and_force_at_point(
+                (float(r[0]), float(r[1]), float(r[2])),
+                (float(actuator_moment[0]), float(actuator_moment[1]), float(actuator_moment[2])),
+                (float(moment[0]), float(moment[1]), float(moment[2])),
+            )
+            Bv = np.array(B)
+            magnetic_force = np.array(F)
+            force = force + magnetic_force
+            # τ·t = (m × B)·t; with m = |m|(cos φ n + sin φ b): τ·t = |m|(cos φ B·b − sin φ B·n).
+            Bn, Bb = float(Bv @ n), float(Bv @ b)
+            magnetic_torque = self.moment_Am2 * (cr * Bb - sr * Bn)
+            torque_axial += magnetic_torque
+            roll_stiffness = -self.moment_Am2 * (sr * Bb + cr * Bn)
+        if self._peristalsis is not None:
+            force = force + self._peristalsis.axial_force(self.t_s) * t
+
+        axial = float(force @ t)
+        transverse = force - axial * t
+        transverse_N = float(np.linalg.norm(transverse))
+
+        clearance = max(sample.radius_m - self.radius_m, 0.0)
+        interference = max(self.radius_m - sample.radius_m, 0.0)
+        wall_load = (
+            transverse_N
+            + p.tissue_hoop_stiffness_N_per_m * interference
+            + self.fold_load_N(self.s_m)
+            + self.bend_load_N(sample.curvature_1_m, clearance)
+            + p.twist_load_N_per_rad * abs(self.twist_rad)
+        )
+
+        # Tissue follows a share of the roll until it has wound up to its limit, then slips.
+        winding_further = self.twist_rad * self.roll_rate_rad_s > 0.0
+        transfer = p.twist_transfer
+        if winding_further and abs(self.twist_rad) >= p.twist_limit_rad:
+            transfer = 0.0
+        relax_rate = self.twist_rad / p.twist_relax_s if p.twist_transfer > 0.0 else 0.0
+
+        v_new, w_new, friction_axial, sticking = self._contact_step(
+            dt_s, axial, torque_axial, roll_stiffness, wall_load, transfer, relax_rate
+        )
+
+        self.contact = ContactReport(
+            wall_load_N=wall_load,
+            axial_friction_N=friction_axial,
+            magnetic_force_N=magnetic_force,
+            magnetic_axial_torque_Nm=magnetic_torque,
+            axial_drive_N=axial,
+            sticking=sticking,
+        )
+
+        self.speed_m_s = v_new
+        self.roll_rate_rad_s = w_new
+        self.roll_rad += dt_s * w_new
+        if p.twist_transfer > 0.0:
+            self.twist_rad += dt_s * (transfer * w_new - relax_rate)
+            self.twist_rad = max(-p.twist_limit_rad, min(p.twist_limit_rad, self.twist_rad))
+            self.max_abs_twist_rad = max(self.max_abs_twist_rad, abs(self.twist_rad))
+        s_new = self.s_m + dt_s * v_new
+        if s_new <= 0.0 or s_new >= self.tube.length_m:
+            # The tube is closed at both ends: the capsule stops against them.
+            s_new = min(max(s_new, 0.0), self.tube.length_m)
+            self.speed_m_s = 0.0
+        self.s_m = s_new
+        # The capsule settles against the wall along the transverse load.
+        self._offset = transverse * (clearance / (transverse_N + _SOFT_TRANSVERSE_N))
+        self.t_s += dt_s
+
+    def _contact_step(
+        self,
+        dt: float,
+        axial_N: float,
+        torque_Nm: float,
+        roll_stiffness: float,
+        wall_load_N: float,
+        transfer: float,
+        relax_rate: float,
+    ) -> tuple[float, float, float, bool]:
+        """Solve the new (v, ω) of one Moreau step with the Coulomb friction disc.
+
+        The unknowns x = (v⁺, ω⁺) satisfy A x = b + Cᵀ P with the friction impulse P in the
+        disc |P| ≤ µN·dt, opposing the contact slip y = C x + y0 (axial speed, tangential
+        slip). Equivalently y minimises ½ yᵀ M y − q·y + µN·dt·|y|, with M = C⁻ᵀAC⁻¹; the
+        minimiser is y = 0 (stick) if |q| ≤ µN·dt, else y = (M + κI)⁻¹q with κ|y| = µN·dt,
+        a scalar equation solved by Newton's method.
+
+        Returns
+        -------
+        v, ω, axial friction (N, along +s), whether the contact sticks.
+        """
+        p = self.params
+        m, J = self.mass_kg, self.inertia_kgm2
+        v, w = self.speed_m_s, self.roll_rate_rad_s
+        k_thread = p.thread_grip_s_per_m * wall_load_N if self.threaded else 0.0
+        lead = self._pitch_per_rad
+
+        # A x = b without friction; the thread is a damper on the screw-slip (lead·ω − v).
+        a11 = m + dt * (p.axial_damping_Ns_per_m + k_thread)
+        a22 = (
+            J
+            + dt * (p.roll_damping_Nms + k_thread * lead * lead)
+            + dt * dt * max(-roll_stiffness, 0.0)
+        )
+        a12 = -dt * k_thread * lead
+        b1 = m * v + dt * axial_N
+        b2 = J * w + dt * torque_Nm
+
+        # Contact slip y = (v, R_eff·ω + R·relax): the gripped tissue follows ``transfer`` of
+        # the roll and unwinds at ``relax_rate``.
+        r_eff = self.radius_m * (1.0 - transfer)
+        y0_2 = self.radius_m * relax_rate
+        # M = C⁻ᵀ A C⁻¹ with C = diag(1, r_eff); q = C⁻ᵀ b + M y0.
+        m11, m12, m22 = a11, a12 / r_eff, a22 / (r_eff * r_eff)
+        q1 = b1 + m12 * y0_2
+        q2 = b2 / r_eff + m22 * y0_2
+        limit = p.friction_coefficient * wall_load_N * dt
+        q_norm = math.hypot(q1, q2)
+        if q_norm <= limit:
+            y1 = y2 = 0.0
+            sticking = True
+        else:
+            kappa = self._solve_friction_scale(m11, m12, m22, q1, q2, limit)
+            det = (m11 + kappa) * (m22 + kappa) - m12 * m12
+            y1 = ((m22 + kappa) * q1 - m12 * q2) / det
+            y2 = ((m11 + kappa) * q2 - m12 * q1) / det
+            sticking = False
+        v_new = y1
+        w_new = (y2 - y0_2) / r_eff
+        # The axial friction impulse is what A x − b leaves over on the first row.
+        friction_axial = (a11 * v_new + a12 * w_new - b1) / dt
+        return v_new, w_new, friction_axial, sticking
+
+    @staticmethod
+    def _solve_friction_scale(
+        m11: float, m12: float, m22: float, q1: float, q2: float, limit: float
+    ) -> float:
+        """κ > 0 with κ·|(M + κI)⁻¹ q| = limit, by Newton's method (g(κ) rises, concave)."""
+        kappa = limit * max(m11, m22) / max(math.hypot(q1, q2) - limit, 1e-300)
+        for _ in range(60):
+            a, c = m11 + kappa, m22 + kappa
+            det = a * c - m12 * m12
+            y1 = (c * q1 - m12 * q2) / det
+            y2 = (a * q2 - m12 * q1) / det
+            ny = math.hypot(y1, y2)
+            g = kappa * ny - limit
+            # dy/dκ = −(M + κI)⁻¹ y
+            d1 = -(c * y1 - m12 * y2) / det
+            d2 = -(a * y2 - m12 * y1) / det
+            dg = ny + kappa * (y1 * d1 + y2 * d2) / ny
+            step = g / dg
+            kappa_next = kappa - step
+            if kappa_next <= 0.0:
+                kappa_next = 0.5 * kappa
+            if abs(kappa_next - kappa) <= 1e-12 * kappa:
+                return kappa_next
+            kappa = kappa_next
+        return kappa
