@@ -217,6 +217,25 @@ class Tube:
         Points are cubic Hermite interpolants of the table (C1, exact tangents at the nodes);
         the frame and the scalars are interpolated linearly, then re-orthonormalised.
         """
+        v = self.sample_floats(s_m)
+        return TubeSample(
+            v[0],
+            np.array(v[1:4]),
+            np.array(v[4:7]),
+            np.array(v[7:10]),
+            np.array(v[10:13]),
+            v[13],
+            v[14],
+        )
+
+    def sample_floats(self, s_m: float) -> tuple[float, ...]:
+        """:meth:`sample` as 15 plain floats, for the physics' hot path.
+
+        Returns
+        -------
+        tuple of float
+            ``(s, px, py, pz, tx, ty, tz, nx, ny, nz, bx, by, bz, radius_m, curvature_1_m)``.
+        """
         s = self._clamp(s_m)
         x = s * self._inv_step
         i = int(x)
@@ -232,9 +251,6 @@ class Tube:
         h00 = 1.0 - h01
         h10 = f * g * g * h
         h11 = -f2 * g * h
-        px = h00 * a[0] + h01 * b[0] + h10 * a[3] + h11 * b[3]
-        py = h00 * a[1] + h01 * b[1] + h10 * a[4] + h11 * b[4]
-        pz = h00 * a[2] + h01 * b[2] + h10 * a[5] + h11 * b[5]
         tx = g * a[3] + f * b[3]
         ty = g * a[4] + f * b[4]
         tz = g * a[5] + f * b[5]
@@ -253,12 +269,20 @@ class Tube:
         nx *= inv
         ny *= inv
         nz *= inv
-        return TubeSample(
+        return (
             s,
-            np.array((px, py, pz)),
-            np.array((tx, ty, tz)),
-            np.array((nx, ny, nz)),
-            np.array((ty * nz - tz * ny, tz * nx - tx * nz, tx * ny - ty * nx)),
+            h00 * a[0] + h01 * b[0] + h10 * a[3] + h11 * b[3],
+            h00 * a[1] + h01 * b[1] + h10 * a[4] + h11 * b[4],
+            h00 * a[2] + h01 * b[2] + h10 * a[5] + h11 * b[5],
+            tx,
+            ty,
+            tz,
+            nx,
+            ny,
+            nz,
+            ty * nz - tz * ny,
+            tz * nx - tx * nz,
+            tx * ny - ty * nx,
             g * a[9] + f * b[9],
             g * a[10] + f * b[10],
         )

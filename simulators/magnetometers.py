@@ -230,9 +230,14 @@ class SimMagnetometerArray:
         """
         if not math.isfinite(frame_t_s):
             raise ValueError(f"frame_t_s: expected a finite time, got {frame_t_s!r}")
-        jitter = np.abs(self._rng.normal(0.0, self.params.sample_jitter_s, self.n_sensors))
+        return self.sample_times_many(np.array([frame_t_s]))[0]
+
+    def sample_times_many(self, frame_t_s: FloatArray) -> FloatArray:
+        """:meth:`sample_times` for F frames, shape (F, S)."""
+        shape = (len(frame_t_s), self.n_sensors)
+        jitter = np.abs(self._rng.normal(0.0, self.params.sample_jitter_s, shape))
         delay = np.minimum(jitter, self._jitter_cap_s)
-        out: FloatArray = frame_t_s + self._slot_offset_s + delay
+        out: FloatArray = np.asarray(frame_t_s, dtype=float)[:, None] + self._slot_offset_s + delay
         return out
 
     def measure(
@@ -293,37 +298,82 @@ class SimMagnetometerArray:
             moment = _per_sensor(actuator_moment, n, "actuator_moment")
             actuator = dipole_field(self.true_positions_m - center, moment)
             field = actuator if field is None else field + actuator
+        return self.read_field(frame_t_s, times, field)
 
-        if field is None:
-            reading_uT = self._static_uT.copy()
+    def read_field(
+        self, frame_t_s: float, sample_t_s: FloatArray, field_T: FloatArray | None
+    ) -> MagFrame:
+        """The sensors' reading of a given external field: the error model and the AK8963.
+
+        For a caller that has already evaluated the magnets' field at
+        :attr:`true_positions_m` (the world does, with its own pose interpolation).
+
+        Parameters
+        ----------
+        frame_t_s : float
+            Start of the sweep, s.
+        sample_t_s : ndarray, shape (S,)
+            Each sensor's sample instant, s.
+        field_T : ndarray, shape (S, 3), or None
+            The magnets' field at each sensor's true position, world axes, T; None: none.
+        """
+        fields = None if field_T is None else np.asarray(field_T, dtype=float)[None]
+        return self.read_fields(
+            np.array([frame_t_s], dtype=float), np.asarray(sample_t_s, dtype=float)[None], fields
+        )[0]
+
+    def read_fields(
+        self, frame_t_s: FloatArray, sample_t_s: FloatArray, fields_T: FloatArray | None
+    ) -> list[MagFrame]:
+        """:meth:`read_field` for F consecutive frames at once (one numpy pass, F× cheaper).
+
+        Parameters
+        ----------
+        frame_t_s : ndarray, shape (F,)
+            Sweep starts, in order, s.
+        sample_t_s : ndarray, shape (F, S)
+            Sample instants, s.
+        fields_T : ndarray, shape (F, S, 3), or None
+            The magnets' field at each sensor's true position per frame, T; None: none.
+        """
+        frames = len(frame_t_s)
+        n = self.n_sensors
+        if fields_T is None:
+            reading_uT = np.broadcast_to(self._static_uT, (frames, n, 3)).copy()
         else:
-            reading_uT = np.einsum("sij,sj->si", self._field_map_uT, field)
+            reading_uT = np.einsum("sij,fsj->fsi", self._field_map_uT, fields_T)
             reading_uT += self._static_uT
         if self.params.noise_uT > 0:
-            reading_uT += self.params.noise_uT * self._rng.standard_normal((n, 3))
+            reading_uT += self.params.noise_uT * self._rng.standard_normal((frames, n, 3))
         if not np.isfinite(reading_uT).all():
-            bad = np.flatnonzero(~np.isfinite(reading_uT).all(axis=1))
+            bad = np.flatnonzero(~np.isfinite(reading_uT).all(axis=2).all(axis=0))
             raise ValueError(f"a magnet centre coincides with sensors {bad.tolist()}")
 
         # The AK8963: HOFL on the sum of magnitudes, then round and clip to its output range.
-        overflow = np.abs(reading_uT).sum(axis=1) > self.params.full_scale_uT
+        overflow = np.abs(reading_uT).sum(axis=2) > self.params.full_scale_uT
         limit = self.params.max_counts
         counts = np.clip(np.rint(reading_uT / self.params.lsb_uT), -limit, limit).astype(np.int16)
         flags = np.where(overflow, SensorFlag.VALID | SensorFlag.OVERFLOW, SensorFlag.VALID)
         flags = flags.astype(np.uint8)
         if self._dead.size:
-            counts[self._dead] = 0
-            flags[self._dead] = SensorFlag.DEAD
+            counts[:, self._dead] = 0
+            flags[:, self._dead] = SensorFlag.DEAD
         if self._stuck.size:
             if self._first_stuck is None:
-                self._first_stuck = (counts[self._stuck].copy(), flags[self._stuck].copy())
-            else:
-                counts[self._stuck], flags[self._stuck] = self._first_stuck
-        counts.setflags(write=False)
-        self._last_counts = counts
-        return MagFrame(
-            t_s=float(frame_t_s), sample_t_s=times, B_T=counts * self._lsb_T, flags=flags
-        )
+                self._first_stuck = (counts[0, self._stuck].copy(), flags[0, self._stuck].copy())
+            counts[:, self._stuck], flags[:, self._stuck] = self._first_stuck
+        B_T = counts * self._lsb_T
+        out = []
+        for k in range(frames):
+            frame_counts = counts[k]
+            frame_counts.setflags(write=False)
+            self._last_counts = frame_counts
+            out.append(
+                MagFrame(
+                    t_s=float(frame_t_s[k]), sample_t_s=sample_t_s[k], B_T=B_T[k], flags=flags[k]
+                )
+            )
+        return out
 
 
 def _check_params(params: SensorParams) -> None:

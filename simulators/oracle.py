@@ -37,8 +37,9 @@ class OracleSettings:
     """[A] RRMA rocking frequency (ref §4: 0.5–2 Hz)."""
     crma_frequency_hz: float = 1.0
     """[A] CRMA spin rate."""
-    control_rate_hz: float = 50.0
-    """Rate of new arm targets and motor commands."""
+    control_rate_hz: float = 25.0
+    """Rate of new arm targets and motor commands: above the daemon's 10 Hz control floor,
+    and often enough that the motor drive treats the rocking set-points as one stream."""
 
 
 class OracleController:

@@ -55,6 +55,10 @@ class PhysicsParams:
     ring_remanence_T: float = 1.235
     """[S] N38 family Br 1.22–1.25 T (ref §1.2); the SH suffix raises coercivity, not Br.
     Gives m = Br·V/µ0 ≈ 0.96 A·m² [D]."""
+    ring_dipole_beyond_mm: float = 150.0
+    """[D] the simulated sensors see the ring's exact field (quadrature, simulators/ring.py)
+    within this distance and its point-dipole field beyond, where the two differ by < 1e-3
+    (< 0.06 µT, under half an LSB)."""
     shell_mass_g: float = 2.7
     """[A] the share of :attr:`capsule_mass_g` that is not the ring (for the roll inertia)."""
     thread_pitch_mm: float = 12.0
@@ -127,10 +131,12 @@ class PhysicsParams:
     """[A] length of one contraction pulse."""
 
     # --- integration ----------------------------------------------------------------------
-    physics_dt_s: float = 0.002
+    physics_dt_s: float = 0.004
     """Physics step. The roll is integrated implicitly in the magnetic stiffness and the
-    friction by a velocity-level (Moreau) step, so the step is stable; 2 ms resolves roll
-    rates of several Hz (ref §3.1: step-out)."""
+    friction by a velocity-level (Moreau) step, so the step is stable; oracle insertions
+    agree within 1 % in speed between 1, 2 and 4 ms (BENCHMARKS.md), and 4 ms still takes
+    a dozen steps per swing of a 1 Hz rocking field. The arm's servo ticks (2 or 8 ms) run
+    inside each step on their own schedule."""
 
     # --- derived quantities ----------------------------------------------------------------
     @property

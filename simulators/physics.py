@@ -26,6 +26,7 @@ Model (parameters and their sources in :mod:`simulators.parameters`):
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 
@@ -165,8 +166,8 @@ class CapsulePhysics:
         self.params = params
         self.threaded = threaded
         self.folds = draw_folds(tube.length_m, params, rng)
-        self._fold_s = np.array([f.s_m for f in self.folds])
-        self._fold_load = np.array([f.load_N for f in self.folds])
+        self._fold_s = [f.s_m for f in self.folds]
+        self._fold_load = [f.load_N for f in self.folds]
         self._fold_width = params.fold_width_mm * 1e-3
         self._peristalsis = PeristalsisSource(params, rng) if params.peristalsis else None
 
@@ -187,8 +188,9 @@ class CapsulePhysics:
         self.roll_rate_rad_s = 0.0
         self.twist_rad = 0.0
         self.max_abs_twist_rad = 0.0
-        self._offset = np.zeros(3)
+        self._offset = (0.0, 0.0, 0.0)
         self.contact = ContactReport()
+        self.pose_floats: tuple[float, ...] = ()
 
     # ------------------------------------------------------------------ geometry
     def state(self) -> CapsuleState:
@@ -202,17 +204,22 @@ class CapsulePhysics:
             roll_rad=self.roll_rad,
             roll_rate_rad_s=self.roll_rate_rad_s,
             twist_rad=self.twist_rad,
-            position=sample.point + self._offset,
+            position=sample.point + np.array(self._offset),
             axis=sample.tangent.copy(),
             moment_dir=c * sample.normal + sn * sample.binormal,
         )
 
     def fold_load_N(self, s_m: float) -> float:
         """Extra wall load of the haustral folds at ``s_m``, N."""
-        if self._fold_s.size == 0:
-            return 0.0
-        z = (s_m - self._fold_s) / self._fold_width
-        return float(np.dot(self._fold_load, np.exp(-0.5 * z * z)))
+        # Only folds within 6σ matter (e^-18 ≈ 1.5e-8 of their load); the list is sorted.
+        reach = 6.0 * self._fold_width
+        lo = bisect.bisect_left(self._fold_s, s_m - reach)
+        hi = bisect.bisect_right(self._fold_s, s_m + reach)
+        total = 0.0
+        for i in range(lo, hi):
+            z = (s_m - self._fold_s[i]) / self._fold_width
+            total += self._fold_load[i] * math.exp(-0.5 * z * z)
+        return total
 
     def bend_load_N(self, curvature_1_m: float, clearance_m: float) -> float:
         """Wall load where the rigid capsule's chord sagitta L²κ/8 exceeds the clearance, N."""
@@ -239,58 +246,70 @@ class CapsulePhysics:
         """Advance by ``dt_s`` under the actuator's field (``None``: no actuator).
 
         ``extra_force_N`` (world frame) and ``extra_axial_torque_Nm`` are loads for tests and
-        disturbances beyond the modelled ones.
+        disturbances beyond the modelled ones. The arithmetic is on plain floats: this runs
+        500 times per simulated second and numpy's per-call overhead would dominate.
         """
         p = self.params
-        sample = self.tube.sample(self.s_m)
-        t, n, b = sample.tangent, sample.normal, sample.binormal
+        _, cx, cy, cz, tx, ty, tz, nx, ny, nz, bx, by, bz, radius, curvature = (
+            self.tube.sample_floats(self.s_m)
+        )
         cr, sr = math.cos(self.roll_rad), math.sin(self.roll_rad)
-        m_dir = cr * n + sr * b
-        position = sample.point + self._offset
+        mx, my, mz = cr * nx + sr * bx, cr * ny + sr * by, cr * nz + sr * bz
+        ox, oy, oz = self._offset
+        px, py, pz = cx + ox, cy + oy, cz + oz
 
-        force = np.array([0.0, 0.0, -self._net_weight_N])
+        fx, fy, fz = 0.0, 0.0, -self._net_weight_N
         if extra_force_N is not None:
-            force = force + extra_force_N
+            fx += float(extra_force_N[0])
+            fy += float(extra_force_N[1])
+            fz += float(extra_force_N[2])
         torque_axial = extra_axial_torque_Nm
         roll_stiffness = 0.0  # dτ_axial/dφ, N·m/rad
-        magnetic_force = np.zeros(3)
+        magnetic_force = (0.0, 0.0, 0.0)
         magnetic_torque = 0.0
         if actuator_center is not None and actuator_moment is not None:
-            moment = self.moment_Am2 * m_dir
-            r = position - actuator_center
-            B, F = field_and_force_at_point(
-                (float(r[0]), float(r[1]), float(r[2])),
+            mc = self.moment_Am2
+            (Bx, By, Bz), magnetic_force = field_and_force_at_point(
+                (
+                    px - float(actuator_center[0]),
+                    py - float(actuator_center[1]),
+                    pz - float(actuator_center[2]),
+                ),
                 (float(actuator_moment[0]), float(actuator_moment[1]), float(actuator_moment[2])),
-                (float(moment[0]), float(moment[1]), float(moment[2])),
+                (mc * mx, mc * my, mc * mz),
             )
-            Bv = np.array(B)
-            magnetic_force = np.array(F)
-            force = force + magnetic_force
+            fx += magnetic_force[0]
+            fy += magnetic_force[1]
+            fz += magnetic_force[2]
             # τ·t = (m × B)·t; with m = |m|(cos φ n + sin φ b): τ·t = |m|(cos φ B·b − sin φ B·n).
-            Bn, Bb = float(Bv @ n), float(Bv @ b)
-            magnetic_torque = self.moment_Am2 * (cr * Bb - sr * Bn)
+            Bn = Bx * nx + By * ny + Bz * nz
+            Bb = Bx * bx + By * by + Bz * bz
+            magnetic_torque = mc * (cr * Bb - sr * Bn)
             torque_axial += magnetic_torque
-            roll_stiffness = -self.moment_Am2 * (sr * Bb + cr * Bn)
+            roll_stiffness = -mc * (sr * Bb + cr * Bn)
         if self._peristalsis is not None:
-            force = force + self._peristalsis.axial_force(self.t_s) * t
+            push = self._peristalsis.axial_force(self.t_s)
+            fx += push * tx
+            fy += push * ty
+            fz += push * tz
 
-        axial = float(force @ t)
-        transverse = force - axial * t
-        transverse_N = float(np.linalg.norm(transverse))
+        axial = fx * tx + fy * ty + fz * tz
+        qx, qy, qz = fx - axial * tx, fy - axial * ty, fz - axial * tz
+        transverse_N = math.sqrt(qx * qx + qy * qy + qz * qz)
 
-        clearance = max(sample.radius_m - self.radius_m, 0.0)
-        interference = max(self.radius_m - sample.radius_m, 0.0)
+        clearance = max(radius - self.radius_m, 0.0)
+        interference = max(self.radius_m - radius, 0.0)
         wall_load = (
             transverse_N
             + p.tissue_hoop_stiffness_N_per_m * interference
             + self.fold_load_N(self.s_m)
-            + self.bend_load_N(sample.curvature_1_m, clearance)
+            + self.bend_load_N(curvature, clearance)
             + p.twist_load_N_per_rad * abs(self.twist_rad)
         )
 
         # Tissue follows a share of the roll until it has wound up to its limit, then slips.
-        winding_further = self.twist_rad * self.roll_rate_rad_s > 0.0
         transfer = p.twist_transfer
+        winding_further = self.twist_rad * self.roll_rate_rad_s > 0.0
         if winding_further and abs(self.twist_rad) >= p.twist_limit_rad:
             transfer = 0.0
         relax_rate = self.twist_rad / p.twist_relax_s if p.twist_transfer > 0.0 else 0.0
@@ -298,22 +317,23 @@ class CapsulePhysics:
         v_new, w_new, friction_axial, sticking = self._contact_step(
             dt_s, axial, torque_axial, roll_stiffness, wall_load, transfer, relax_rate
         )
-
         self.contact = ContactReport(
             wall_load_N=wall_load,
             axial_friction_N=friction_axial,
-            magnetic_force_N=magnetic_force,
+            magnetic_force_N=np.array(magnetic_force),
             magnetic_axial_torque_Nm=magnetic_torque,
             axial_drive_N=axial,
             sticking=sticking,
         )
+        # The pose this step acted on, for the world's record and the sensors.
+        self.pose_floats = (px, py, pz, tx, ty, tz, mx, my, mz)
 
         self.speed_m_s = v_new
         self.roll_rate_rad_s = w_new
         self.roll_rad += dt_s * w_new
         if p.twist_transfer > 0.0:
-            self.twist_rad += dt_s * (transfer * w_new - relax_rate)
-            self.twist_rad = max(-p.twist_limit_rad, min(p.twist_limit_rad, self.twist_rad))
+            twist = self.twist_rad + dt_s * (transfer * w_new - relax_rate)
+            self.twist_rad = max(-p.twist_limit_rad, min(p.twist_limit_rad, twist))
             self.max_abs_twist_rad = max(self.max_abs_twist_rad, abs(self.twist_rad))
         s_new = self.s_m + dt_s * v_new
         if s_new <= 0.0 or s_new >= self.tube.length_m:
@@ -322,7 +342,8 @@ class CapsulePhysics:
             self.speed_m_s = 0.0
         self.s_m = s_new
         # The capsule settles against the wall along the transverse load.
-        self._offset = transverse * (clearance / (transverse_N + _SOFT_TRANSVERSE_N))
+        k = clearance / (transverse_N + _SOFT_TRANSVERSE_N)
+        self._offset = (qx * k, qy * k, qz * k)
         self.t_s += dt_s
 
     def _contact_step(

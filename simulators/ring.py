@@ -54,7 +54,7 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from algorithms.magnetics import K_DIPOLE
+from algorithms.magnetics import K_DIPOLE, dipole_field
 from simulators.parameters import PhysicsParams
 
 FloatArray = NDArray[np.float64]
@@ -79,6 +79,11 @@ class RingMagnet:
         Quadrature orders: Gauss–Legendre nodes in radius, uniform nodes in angle,
         Gauss–Legendre nodes along the axis. The defaults meet 1e-3 relative error at
         50 mm (see the module docstring).
+    dipole_beyond_m : float, optional
+        Points farther than this from the ring centre get the single point dipole instead of
+        the quadrature (None: the quadrature everywhere). From 150 mm the dipole is within
+        1e-3 of the exact ring (module docstring), which spares most of the cost for an array
+        whose far sensors see the capsule from 20–40 cm.
 
     Attributes
     ----------
@@ -97,7 +102,13 @@ class RingMagnet:
         n_radial: int = 2,
         n_angular: int = 6,
         n_axial: int = 3,
+        dipole_beyond_m: float | None = None,
     ) -> None:
+        if dipole_beyond_m is not None and not dipole_beyond_m > 0:
+            raise ValueError(
+                f"dipole_beyond_m: expected a positive distance, got {dipole_beyond_m!r}"
+            )
+        self.dipole_beyond_m = dipole_beyond_m
         if not (math.isfinite(outer_radius_m) and outer_radius_m > 0):
             raise ValueError(f"outer_radius_m: expected a positive length, got {outer_radius_m!r}")
         if not (math.isfinite(inner_radius_m) and 0 <= inner_radius_m < outer_radius_m):
@@ -124,13 +135,16 @@ class RingMagnet:
         self._coef = K_DIPOLE * self.moment_Am2 * self.weights
 
     @classmethod
-    def from_params(cls, physics: PhysicsParams) -> RingMagnet:
+    def from_params(
+        cls, physics: PhysicsParams, dipole_beyond_m: float | None = None
+    ) -> RingMagnet:
         """The capsule's ring as :class:`PhysicsParams` describes it (≈ 0.96 A·m²)."""
         return cls(
             outer_radius_m=physics.ring_outer_diameter_mm * 5e-4,
             inner_radius_m=physics.ring_inner_diameter_mm * 5e-4,
             length_m=physics.ring_length_mm * 1e-3,
             moment_Am2=physics.capsule_moment_Am2,
+            dipole_beyond_m=dipole_beyond_m,
         )
 
     @property
@@ -182,6 +196,29 @@ class RingMagnet:
         if not np.isfinite(c).all():
             raise ValueError("centers: expected finite coordinates")
         _check_frame(a, u)
+        return self.field_unchecked(p - c, a, u)
+
+    def field_unchecked(self, d: FloatArray, a: FloatArray, u: FloatArray) -> FloatArray:
+        """:meth:`field` without input checks, for a caller that guarantees them.
+
+        Parameters
+        ----------
+        d : ndarray, shape (n, 3)
+            Displacement of each observation point from its ring centre, m.
+        a, u : ndarray, shape (n, 3)
+            Unit ring axis and unit moment direction (perpendicular) for each point.
+        """
+        if self.dipole_beyond_m is None:
+            return self._quadrature(d, u, a)
+        # The dipole everywhere (cheap), then the quadrature over it where it matters.
+        out: FloatArray = dipole_field(d, self.moment_Am2 * u)
+        near = np.flatnonzero(np.einsum("ij,ij->i", d, d) <= self.dipole_beyond_m**2)
+        if near.size:
+            out[near] = self._quadrature(d[near], u[near], a[near])
+        return out
+
+    def _quadrature(self, d: FloatArray, u: FloatArray, a: FloatArray) -> FloatArray:
+        """The quadrature field at displacements ``d`` (n, 3) from centres with frames u, a."""
         # Third axis of the ring frame, v = a × u (written out: np.cross is slower here).
         ax, ay, az = a[:, 0], a[:, 1], a[:, 2]
         ux, uy, uz = u[:, 0], u[:, 1], u[:, 2]
@@ -189,9 +226,7 @@ class RingMagnet:
         v[:, 0] = ay * uz - az * uy
         v[:, 1] = az * ux - ax * uz
         v[:, 2] = ax * uy - ay * ux
-
         # Observer in the ring frame, then its displacement from every node, (n, K).
-        d = p - c
         rx = np.einsum("ij,ij->i", d, u)[:, None] - self._sx
         ry = np.einsum("ij,ij->i", d, v)[:, None] - self._sy
         rz = np.einsum("ij,ij->i", d, a)[:, None] - self._sz

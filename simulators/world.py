@@ -9,11 +9,11 @@ instant within the sweep, with the poses interpolated to that instant.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from enum import StrEnum
 
 import numpy as np
 
+from algorithms.magnetics import dipole_field
 from drivers.types import MagFrame
 from simulators.actuator import ActuatorKinematics, MagnetPose
 from simulators.arm import SimArm
@@ -21,11 +21,24 @@ from simulators.environments import Scenario
 from simulators.magnetometers import SimMagnetometerArray
 from simulators.motor import SimMotor
 from simulators.parameters import ArmParams, MotorParams
-from simulators.physics import CapsulePhysics, CapsuleState
+from simulators.physics import CapsulePhysics
 from simulators.ring import RingMagnet
 
-_HISTORY_STEPS = 32
-"""Physics steps kept for interpolating sensor sample instants (64 ms at 2 ms)."""
+_HISTORY_KEEP = 16
+"""Physics steps kept across a wrap of the history buffer, for the sweeps still due (64 ms
+at 4 ms; a sweep needs its 8 ms)."""
+_HISTORY_CAPACITY = 512
+"""Rows of the history buffer; when full, the newest :data:`_HISTORY_KEEP` move to the front."""
+# Columns of a history row: t, capsule centre (3), axis (3), moment direction (3), actuator
+# centre (3), actuator moment (3).
+_T, _POS, _AXIS, _MDIR, _ACT, _AMOM = (
+    0,
+    slice(1, 4),
+    slice(4, 7),
+    slice(7, 10),
+    slice(10, 13),
+    slice(13, 16),
+)
 
 
 class Actuation(StrEnum):
@@ -42,15 +55,6 @@ class Actuation(StrEnum):
     def threaded_capsule(self) -> bool:
         """CRMA drives a threaded capsule; DMA and RRMA a smooth one (paper §II-B)."""
         return self is Actuation.CRMA
-
-
-@dataclass(frozen=True)
-class TrueSnapshot:
-    """True poses at one physics step (world frame)."""
-
-    t_s: float
-    capsule: CapsuleState
-    actuator: MagnetPose
 
 
 class World:
@@ -102,12 +106,15 @@ class World:
         flange_position, flange_rotation = self.kinematics.flange_for(*initial_actuator)
         self.arm = SimArm(self.arm_params, flange_position, flange_rotation)
         self.motor = SimMotor(self.motor_params)
-        self.ring = RingMagnet.from_params(scenario.physics)
+        self.ring = RingMagnet.from_params(
+            scenario.physics, dipole_beyond_m=scenario.physics.ring_dipole_beyond_mm * 1e-3
+        )
         self.sensors = SimMagnetometerArray(scenario.sensors, self.ring, sensor_rng)
         self.frame_period_s = 1.0 / scenario.sensors.rate_hz
         self._next_frame_t = 0.0
         self._frame_latency_s = scenario.sensors.sweep_s + 5.0 * scenario.sensors.sample_jitter_s
-        self._history: list[TrueSnapshot] = []
+        self._rows = np.zeros((_HISTORY_CAPACITY, 16))
+        self._count = 0
         self._record()
 
     # ------------------------------------------------------------------ state
@@ -127,10 +134,10 @@ class World:
             self.arm.position_base, self.arm.rotation_base, self.motor.encoder_angle_rad()
         )
 
-    @property
-    def history(self) -> list[TrueSnapshot]:
-        """The most recent true snapshots, oldest first."""
-        return self._history
+    def recent_history(self) -> np.ndarray:
+        """The recorded true poses, oldest first, shape (K, 16): t, capsule centre, axis,
+        moment direction, actuator centre, actuator moment (SI, world frame)."""
+        return self._rows[: self._count]
 
     # ------------------------------------------------------------------ stepping
     def step(self) -> None:
@@ -144,46 +151,66 @@ class World:
 
     def advance_to(self, t_s: float, frames: bool = True) -> list[MagFrame]:
         """Step until ``t_s``; return the magnetometer frames completed on the way."""
-        completed: list[MagFrame] = []
+        due: list[float] = []
         while self.t_s + 0.5 * self.dt_s < t_s:
             self.step()
             if frames:
                 while self.t_s >= self._next_frame_t + self._frame_latency_s:
-                    completed.append(self._measure(self._next_frame_t))
+                    due.append(self._next_frame_t)
                     self._next_frame_t += self.frame_period_s
+                if self._count == _HISTORY_CAPACITY and due:
+                    # The history is about to wrap: sweep what it still holds.
+                    return self._measure_many(np.array(due)) + self.advance_to(t_s, frames)
             else:
                 self._next_frame_t = math.ceil(self.t_s / self.frame_period_s) * self.frame_period_s
-        return completed
+        return self._measure_many(np.array(due)) if due else []
 
     def _record(self, pose: MagnetPose | None = None) -> None:
-        snapshot = TrueSnapshot(self.t_s, self.capsule.state(), pose or self.actuator_pose())
-        self._history.append(snapshot)
-        if len(self._history) > _HISTORY_STEPS:
-            del self._history[0]
+        if self._count == _HISTORY_CAPACITY:
+            self._rows[:_HISTORY_KEEP] = self._rows[-_HISTORY_KEEP:]
+            self._count = _HISTORY_KEEP
+        pose = pose or self.actuator_pose()
+        capsule = self.capsule.pose_floats
+        if not capsule:
+            state = self.capsule.state()
+            capsule = (*state.position.tolist(), *state.axis.tolist(), *state.moment_dir.tolist())
+        self._rows[self._count] = (
+            self.t_s,
+            *capsule,
+            *pose.center_m.tolist(),
+            *pose.moment_Am2.tolist(),
+        )
+        self._count += 1
 
     def _measure(self, frame_t_s: float) -> MagFrame:
-        sample_t = self.sensors.sample_times(frame_t_s)
-        times = np.array([h.t_s for h in self._history])
-        # Each sensor's instant between two recorded steps: linear blend of the poses.
-        idx = np.clip(np.searchsorted(times, sample_t) - 1, 0, len(times) - 2)
-        span = times[idx + 1] - times[idx]
-        w = np.clip((sample_t - times[idx]) / np.where(span > 0, span, 1.0), 0.0, 1.0)[:, None]
+        return self._measure_many(np.array([frame_t_s]))[0]
 
-        def blend(values: np.ndarray) -> np.ndarray:
-            return (1.0 - w) * values[idx] + w * values[idx + 1]
-
-        def blend_unit(values: np.ndarray) -> np.ndarray:
-            v = blend(values)
-            return v / np.linalg.norm(v, axis=1, keepdims=True)
-
-        caps = [h.capsule for h in self._history]
-        acts = [h.actuator for h in self._history]
-        return self.sensors.measure(
-            frame_t_s,
-            sample_t,
-            capsule_center=blend(np.array([c.position for c in caps])),
-            capsule_axis=blend_unit(np.array([c.axis for c in caps])),
-            capsule_moment_dir=blend_unit(np.array([c.moment_dir for c in caps])),
-            actuator_center=blend(np.array([a.center_m for a in acts])),
-            actuator_moment=blend(np.array([a.moment_Am2 for a in acts])),
+    def _measure_many(self, frame_t_s: np.ndarray) -> list[MagFrame]:
+        """Sweep the array for F frames whose sample instants the history covers."""
+        frames = len(frame_t_s)
+        sample_t = self.sensors.sample_times_many(frame_t_s).ravel()
+        rows = self._rows[: self._count]
+        # Steps are uniform, so the bracketing rows follow from the first row's time.
+        last = self._count - 2
+        idx = np.minimum(
+            np.maximum(((sample_t - rows[0, _T]) / self.dt_s).astype(np.intp), 0), last
+        )
+        lo = rows[idx]
+        hi = rows[idx + 1]
+        w = ((sample_t - lo[:, 0]) / (hi[:, 0] - lo[:, 0]))[:, None]
+        w = np.minimum(np.maximum(w, 0.0), 1.0)
+        blended = lo + w * (hi - lo)
+        axis = blended[:, _AXIS]
+        axis /= np.sqrt(np.einsum("ij,ij->i", axis, axis))[:, None]
+        moment = blended[:, _MDIR]
+        # Blending two poses tilts the moment off the blended axis by up to a step's turn;
+        # project it back so the ring stays diametrically magnetised.
+        moment -= np.einsum("ij,ij->i", moment, axis)[:, None] * axis
+        moment /= np.sqrt(np.einsum("ij,ij->i", moment, moment))[:, None]
+        positions = np.tile(self.sensors.true_positions_m, (frames, 1))
+        field = self.ring.field_unchecked(positions - blended[:, _POS], axis, moment)
+        field += dipole_field(positions - blended[:, _ACT], blended[:, _AMOM])
+        n = self.sensors.n_sensors
+        return self.sensors.read_fields(
+            frame_t_s, sample_t.reshape(frames, n), field.reshape(frames, n, 3)
         )

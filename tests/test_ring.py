@@ -205,3 +205,27 @@ def test_bad_field_arguments_are_refused(
 ) -> None:
     with pytest.raises(ValueError, match=message):
         ring.field(points, np.zeros(3), axis, moment_dir)
+
+
+def test_far_points_use_the_dipole_within_its_documented_error() -> None:
+    """With ``dipole_beyond_m``, far points get the point dipole, which is within 1e-3 of the
+    exact ring from 150 mm (module table), and near points keep the quadrature."""
+    physics = PhysicsParams()
+    hybrid = RingMagnet.from_params(physics, dipole_beyond_m=0.15)
+    exact_rule = RingMagnet.from_params(physics)
+    rng = np.random.default_rng(11)
+    directions = rng.normal(size=(200, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    distances = rng.uniform(0.06, 0.3, size=(200, 1))
+    center = np.array([0.01, -0.02, 0.09])
+    points = center + directions * distances
+    axis, moment = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.6, 0.8])
+    got = hybrid.field(points, center, axis, moment)
+    reference = exact_rule.field(points, center, axis, moment)
+    near = distances[:, 0] <= 0.15
+    np.testing.assert_array_equal(got[near], reference[near])
+    rel = np.linalg.norm(got[~near] - reference[~near], axis=1) / np.linalg.norm(
+        reference[~near], axis=1
+    )
+    assert rel.max() < 1e-3
+    assert rel.max() > 0.0  # the far points really took the cheaper model

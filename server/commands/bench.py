@@ -56,6 +56,7 @@ def bench_sim(scenario_name: str, seconds: float) -> dict[str, Any]:
         t_next += controller.period_s
         frames += len(world.advance_to(t_next, frames=True))
     wall = perf_seconds() - start
+    sim_s = world.t_s
 
     # Per-part costs, measured on the same world afterwards.
     step_times = []
@@ -72,15 +73,17 @@ def bench_sim(scenario_name: str, seconds: float) -> dict[str, Any]:
         "schema": "capnav.bench.sim/1",
         "scenario": scenario.name,
         "actuation": "rrma",
-        "sim_s": round(world.t_s, 3),
+        "sim_s": round(sim_s, 3),
         "wall_s": round(wall, 3),
-        "rtf": round(world.t_s / wall, 1),
+        "rtf": round(sim_s / wall, 1),
         "frames": frames,
-        "frame_rate_hz": round(frames / world.t_s, 1),
+        "frame_rate_hz": round(frames / sim_s, 1),
         "physics_rate_hz": round(1.0 / world.dt_s, 1),
         "physics_step_us_median": round(statistics.median(step_times) * 1e6, 1),
         "frame_us_median": round(statistics.median(frame_times) * 1e6, 1),
         "capsule_distance_mm": round(world.capsule.s_m * 1e3, 1),
+        "note": "frame_us_median times one frame alone; in the run, frames are swept in "
+        "batches per control period, which costs less per frame",
         "machine": machine(),
     }
 
