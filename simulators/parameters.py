@@ -64,9 +64,13 @@ class PhysicsParams:
     thread_pitch_mm: float = 12.0
     """[A] helical thread of the CRMA capsule (the paper's CRMA capsule is threaded; its
     pitch is not given)."""
-    thread_grip_s_per_m: float = 25.0
-    """[A] screw coupling of the thread per newton of wall load: the thread pushes with
-    ``grip × N × (ω·pitch/2π − v)``. Zero slip at the screw speed, as a nut on a bolt."""
+    thread_traction_coefficient: float = 0.10
+    """[A] the most axial traction the thread's flanks can take from the wall, per newton of
+    wall load (twice wet-tissue friction: the flanks interlock rather than slide). The thread
+    pushes with ``coefficient × N × tanh(σ / slip speed)``, σ = pitch/2π · ω_rel − v the
+    screw slip against the wall, ω_rel the roll relative to the tissue."""
+    thread_slip_speed_mm_s: float = 2.0
+    """[A] screw slip at which the thread's traction reaches 76 % (tanh 1) of its maximum."""
 
     # --- actuator (paper §III-A) -----------------------------------------------------------
     actuator_diameter_mm: float = 50.0
@@ -118,6 +122,10 @@ class PhysicsParams:
     twist_load_N_per_rad: float = 0.0
     """[A] extra normal load per radian of wound-in tissue twist (malrotation tightens the
     lumen around the capsule)."""
+    specimen_spread: float = 0.0
+    """[A] relative spread (log-normal σ) of the tissue's friction, hoop stiffness, twist
+    transfer and twist load, drawn once per seed: no two ex-vivo specimens, nor two
+    placements of one, are alike. 0: every seed sees the nominal tissue."""
 
     # --- peristalsis (optional disturbance) -----------------------------------------------
     peristalsis: bool = False
@@ -299,6 +307,7 @@ MATERIAL_PRESETS: dict[str, dict[str, Any]] = {
         "fold_load_N": 0.25,  # [A]
         "twist_transfer": 0.35,  # [A]
         "twist_load_N_per_rad": 0.05,  # [A]
+        "specimen_spread": 0.3,  # [A]
     },
 }
 

@@ -27,6 +27,7 @@ Model (parameters and their sources in :mod:`simulators.parameters`):
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -82,6 +83,33 @@ class ContactReport:
     axial_drive_N: float = 0.0
     """Axial load other than friction, drag and thread: magnetic, gravity, peristalsis, extra."""
     sticking: bool = False
+
+
+_SPECIMEN_FIELDS = (
+    "friction_coefficient",
+    "tissue_hoop_stiffness_N_per_m",
+    "twist_transfer",
+    "twist_load_N_per_rad",
+)
+_MAX_TWIST_TRANSFER = 0.9
+
+
+def draw_specimen(params: PhysicsParams, rng: np.random.Generator) -> PhysicsParams:
+    """``params`` with the tissue properties of one specimen, drawn per seed.
+
+    Each of the tissue's friction, hoop stiffness, twist transfer and twist load is scaled by
+    an independent log-normal factor of median 1 and σ ``specimen_spread``; the twist
+    transfer stays below 0.9 (some slip always remains at the contact).
+    """
+    if params.specimen_spread <= 0.0:
+        return params
+    factors = rng.lognormal(0.0, params.specimen_spread, len(_SPECIMEN_FIELDS))
+    changes = {
+        name: getattr(params, name) * float(factor)
+        for name, factor in zip(_SPECIMEN_FIELDS, factors, strict=True)
+    }
+    changes["twist_transfer"] = min(changes["twist_transfer"], _MAX_TWIST_TRANSFER)
+    return dataclasses.replace(params, **changes)
 
 
 def draw_folds(length_m: float, params: PhysicsParams, rng: np.random.Generator) -> list[Fold]:
@@ -371,19 +399,31 @@ class CapsulePhysics:
         p = self.params
         m, J = self.mass_kg, self.inertia_kgm2
         v, w = self.speed_m_s, self.roll_rate_rad_s
-        k_thread = p.thread_grip_s_per_m * wall_load_N if self.threaded else 0.0
         lead = self._pitch_per_rad
 
-        # A x = b without friction; the thread is a damper on the screw-slip (lead·ω − v).
-        a11 = m + dt * (p.axial_damping_Ns_per_m + k_thread)
-        a22 = (
-            J
-            + dt * (p.roll_damping_Nms + k_thread * lead * lead)
-            + dt * dt * max(-roll_stiffness, 0.0)
-        )
-        a12 = -dt * k_thread * lead
+        # A x = b without friction.
+        a11 = m + dt * p.axial_damping_Ns_per_m
+        a22 = J + dt * p.roll_damping_Nms + dt * dt * max(-roll_stiffness, 0.0)
+        a12 = 0.0
         b1 = m * v + dt * axial_N
         b2 = J * w + dt * torque_Nm
+        if self.threaded:
+            # The thread's traction F(σ) acts on the screw slip σ = c·x + e against the wall,
+            # c = (−1, lead·(1 − transfer)), e = lead·relax; it pushes along −c. Linearised
+            # about the present slip, it is taken implicitly: (A + dt·k·c cᵀ) x = b − dt·c·F̃.
+            c2 = lead * (1.0 - transfer)
+            e = lead * relax_rate
+            sigma0 = c2 * w + e - v
+            cap = p.thread_traction_coefficient * wall_load_N
+            v_slip = p.thread_slip_speed_mm_s * 1e-3
+            tanh0 = math.tanh(sigma0 / v_slip)
+            k = cap * (1.0 - tanh0 * tanh0) / v_slip
+            f_tilde = cap * tanh0 + k * (e - sigma0)
+            a11 += dt * k
+            a22 += dt * k * c2 * c2
+            a12 -= dt * k * c2
+            b1 += dt * f_tilde
+            b2 -= dt * c2 * f_tilde
 
         # Contact slip y = (v, R_eff·ω + R·relax): the gripped tissue follows ``transfer`` of
         # the roll and unwinds at ``relax_rate``.

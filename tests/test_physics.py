@@ -230,3 +230,30 @@ def test_a_tight_bend_loads_the_rigid_capsule() -> None:
     tight = cap.bend_load_N(2.0 * 8.0 * clearance / 0.035**2, clearance)
     assert gentle == 0.0
     assert tight == pytest.approx(_dry().bend_stiffness_N_per_m * (clearance - 0.25e-3), rel=1e-9)
+
+
+def test_specimens_vary_per_seed_with_the_configured_spread() -> None:
+    from simulators.physics import draw_specimen
+
+    colon = physics_for_material("colon")
+    draws = np.array(
+        [
+            draw_specimen(colon, np.random.default_rng(seed)).friction_coefficient
+            for seed in range(400)
+        ]
+    )
+    log_ratio = np.log(draws / colon.friction_coefficient)
+    # Log-normal of median 1: the log has mean 0 and σ = spread (standard errors for n = 400).
+    assert abs(log_ratio.mean()) < 4.0 * colon.specimen_spread / np.sqrt(400)
+    assert log_ratio.std() == pytest.approx(colon.specimen_spread, rel=0.15)
+    pvc = PhysicsParams()
+    assert draw_specimen(pvc, np.random.default_rng(1)) == pvc
+    assert (
+        max(
+            draw_specimen(
+                dataclasses.replace(colon, twist_transfer=0.85), np.random.default_rng(s)
+            ).twist_transfer
+            for s in range(50)
+        )
+        <= 0.9
+    )

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import json
 import math
+import statistics
 import sys
 from pathlib import Path
 from typing import Any
@@ -27,8 +29,23 @@ def register(commands: Any) -> None:
             f"Built-in scenarios: {', '.join(builtin_scenarios())}."
         ),
     )
-    parser.add_argument("--scenario", required=True, help="a built-in name or a scenario JSON file")
-    parser.add_argument("--actuation", choices=[a.value for a in Actuation], default="rrma")
+    parser.add_argument(
+        "--scenario",
+        required=True,
+        help="a built-in name or a scenario JSON file; several separated by commas, or 'all'",
+    )
+    parser.add_argument(
+        "--actuation",
+        default="rrma",
+        help="dma, crma or rrma; several separated by commas, or 'all'",
+    )
+    parser.add_argument(
+        "--trials",
+        type=int,
+        default=1,
+        help="runs per scenario and method (seeds seed, seed+1, ...)",
+    )
+    parser.add_argument("--jobs", type=int, default=1, help="runs in parallel processes")
     parser.add_argument(
         "--oracle",
         action="store_true",
@@ -54,6 +71,21 @@ def register(commands: Any) -> None:
     parser.set_defaults(run=run)
 
 
+def _actuations(text: str) -> list[Actuation]:
+    names = [a.value for a in Actuation] if text == "all" else [t.strip() for t in text.split(",")]
+    known = [a.value for a in Actuation]
+    for name in names:
+        if name not in known:
+            raise ValueError(f"--actuation: expected {', '.join(known)} or all, got {name!r}")
+    return [Actuation(name) for name in names]
+
+
+def _scenario_names(text: str) -> list[str]:
+    return (
+        builtin_scenarios() if text == "all" else [t.strip() for t in text.split(",") if t.strip()]
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     if not args.oracle:
         raise ValueError("--oracle is required: the navigator with localization is not built yet")
@@ -61,8 +93,20 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--pace: expected a positive number, got {args.pace}")
     if args.time_limit is not None and not args.time_limit > 0:
         raise ValueError(f"--time-limit: expected a positive number, got {args.time_limit}")
-    scenario = load_scenario(args.scenario)
-    actuation = Actuation(args.actuation)
+    if args.trials < 1:
+        raise ValueError(f"--trials: expected at least 1, got {args.trials}")
+    if args.jobs < 1:
+        raise ValueError(f"--jobs: expected at least 1, got {args.jobs}")
+    actuations = _actuations(args.actuation)
+    names = _scenario_names(args.scenario)
+    # Load everything first: a bad scenario is reported before any run starts.
+    scenarios = [load_scenario(name) for name in names]
+    if len(scenarios) > 1 or len(actuations) > 1 or args.trials > 1:
+        if args.live:
+            raise ValueError("--live shows one run: give one scenario, one method, one trial")
+        return _run_matrix(args, names, actuations)
+    scenario = scenarios[0]
+    actuation = actuations[0]
     world = World(scenario, actuation, seed=args.seed)
     limit = (
         args.time_limit if args.time_limit is not None else time_limit_for(scenario.tube.length_m)
@@ -101,6 +145,84 @@ def run(args: argparse.Namespace) -> int:
         plot_oracle_run(result, scenario.tube, args.plot)
         print(f"plot: {args.plot}", file=sys.stderr)
     return 0
+
+
+def _one_run(job: tuple[str, str, int, float | None]) -> dict[str, Any]:
+    """One oracle run in a worker process; returns its summary."""
+    name, actuation, seed, time_limit = job
+    scenario = load_scenario(name)
+    world = World(scenario, Actuation(actuation), seed=seed)
+    return summarise(run_oracle(world, Actuation(actuation), time_limit_s=time_limit))
+
+
+def _run_matrix(args: argparse.Namespace, names: list[str], actuations: list[Actuation]) -> int:
+    jobs = [
+        (name, actuation.value, args.seed + trial, args.time_limit)
+        for name in names
+        for actuation in actuations
+        for trial in range(args.trials)
+    ]
+    progress = ProgressBar("oracle runs", enabled=not args.quiet)
+    results: list[dict[str, Any]] = []
+    if args.jobs == 1:
+        for job in jobs:
+            results.append(_one_run(job))
+            progress.update(len(results) / len(jobs), f"{len(results)}/{len(jobs)}")
+    else:
+        with concurrent.futures.ProcessPoolExecutor(max_workers=args.jobs) as pool:
+            for summary in pool.map(_one_run, jobs):
+                results.append(summary)
+                progress.update(len(results) / len(jobs), f"{len(results)}/{len(jobs)}")
+    progress.close()
+    table = aggregate(results)
+    print(format_table(table))
+    if args.json is not None:
+        document = {"schema": "capnav.simulate.matrix/1", "summary": table, "runs": results}
+        args.json.write_text(json.dumps(document, indent=2) + "\n", encoding="utf-8")
+    return 0
+
+
+def aggregate(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Success rate and speed of the successful runs, per scenario and method."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in results:
+        groups.setdefault((r["scenario"], r["actuation"]), []).append(r)
+    rows = []
+    for (scenario, actuation), runs in groups.items():
+        done = [r for r in runs if r["reached_end"]]
+        speeds = [r["speed_mm_s"] for r in done]
+        rows.append(
+            {
+                "scenario": scenario,
+                "length_mm": runs[0]["length_mm"],
+                "actuation": actuation,
+                "trials": len(runs),
+                "success_rate": round(len(done) / len(runs), 3),
+                "speed_mm_s_mean": round(statistics.fmean(speeds), 2) if speeds else None,
+                "speed_mm_s_std": round(statistics.stdev(speeds), 2) if len(speeds) > 1 else None,
+                "max_twist_deg_mean": round(statistics.fmean(r["max_twist_deg"] for r in runs), 0),
+                "reached_mm_mean": round(statistics.fmean(r["distance_mm"] for r in runs), 1),
+            }
+        )
+    return rows
+
+
+def format_table(rows: list[dict[str, Any]]) -> str:
+    header = (
+        f"{'scenario':<14}{'length':>8}  {'method':<6}{'success':>9}{'speed mm/s':>16}"
+        f"{'reached mm':>12}{'twist deg':>11}"
+    )
+    lines = [header, "-" * len(header)]
+    for r in rows:
+        speed = "-" if r["speed_mm_s_mean"] is None else f"{r['speed_mm_s_mean']:.2f}"
+        if r["speed_mm_s_std"] is not None:
+            speed += f" ± {r['speed_mm_s_std']:.2f}"
+        lines.append(
+            f"{r['scenario']:<14}{r['length_mm']:>8.0f}  {r['actuation']:<6}"
+            f"{r['success_rate'] * 100:>8.0f}%{speed:>16}{r['reached_mm_mean']:>12.1f}"
+            f"{r['max_twist_deg_mean']:>11.0f}"
+        )
+    return "\n".join(lines)
 
 
 def summarise(result: OracleRun) -> dict[str, Any]:

@@ -1,0 +1,111 @@
+"""The command line: `capnav simulate` and `capnav bench sim`, their outputs and their errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from server.cli import main
+
+
+def test_simulate_writes_a_summary_and_a_plot(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "run.json"
+    plot = tmp_path / "run.png"
+    status = main(
+        [
+            "simulate",
+            "--scenario",
+            "pvc-straight",
+            "--actuation",
+            "crma",
+            "--oracle",
+            "--quiet",
+            "--json",
+            str(out),
+            "--plot",
+            str(plot),
+        ]
+    )
+    assert status == 0
+    summary = json.loads(out.read_text())
+    assert summary["schema"] == "capnav.simulate/1"
+    assert summary["reached_end"] is True
+    assert summary["length_mm"] == pytest.approx(180.0, abs=1.0)
+    assert summary["speed_mm_s"] > 0
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "reached the end" in capsys.readouterr().out
+
+
+def test_simulate_matrix_aggregates_trials(tmp_path: Path) -> None:
+    out = tmp_path / "matrix.json"
+    status = main(
+        [
+            "simulate",
+            "--scenario",
+            "pvc-straight",
+            "--actuation",
+            "rrma,dma",
+            "--oracle",
+            "--trials",
+            "2",
+            "--quiet",
+            "--time-limit",
+            "5",
+            "--json",
+            str(out),
+        ]
+    )
+    assert status == 0
+    document = json.loads(out.read_text())
+    assert [row["actuation"] for row in document["summary"]] == ["rrma", "dma"]
+    assert all(row["trials"] == 2 for row in document["summary"])
+    assert sorted({run["seed"] for run in document["runs"]}) == [0, 1]
+    # Five simulated seconds cannot cover 180 mm at 10 mm/s.
+    assert all(row["success_rate"] == 0.0 for row in document["summary"])
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["simulate", "--scenario", "pvc-straight"], "--oracle is required"),
+        (["simulate", "--scenario", "nowhere", "--oracle"], "built-in"),
+        (
+            ["simulate", "--scenario", "pvc-straight", "--oracle", "--actuation", "push"],
+            "--actuation",
+        ),
+        (["simulate", "--scenario", "pvc-straight", "--oracle", "--pace", "0"], "--pace"),
+        (["simulate", "--scenario", "pvc-straight", "--oracle", "--trials", "0"], "--trials"),
+        (["bench", "sim", "--seconds", "-1"], "--seconds"),
+    ],
+)
+def test_bad_arguments_give_one_clear_line_and_exit_2(
+    argv: list[str], message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err
+    assert len(err.splitlines()) == 1
+
+
+def test_a_malformed_scenario_file_names_the_field(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bad = tmp_path / "bad.json"
+    bad.write_text(
+        json.dumps({"name": "x", "material": "pvc", "centerline_mm": [[0, 0, 90]], "radius_mm": 10})
+    )
+    assert main(["simulate", "--scenario", str(bad), "--oracle"]) == 2
+    assert "centerline_mm" in capsys.readouterr().err
+
+
+def test_bench_sim_reports_the_real_time_factor(tmp_path: Path) -> None:
+    out = tmp_path / "bench.json"
+    assert main(["bench", "sim", "--seconds", "2", "--json", str(out)]) == 0
+    figures = json.loads(out.read_text())
+    assert figures["rtf"] > 0
+    assert figures["frame_rate_hz"] == pytest.approx(100.0, rel=0.05)
+    assert {"physics_step_us_median", "frame_us_median", "machine"} <= figures.keys()
