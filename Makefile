@@ -12,9 +12,9 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
-# The live simulation of the straight PVC tube, paced at real time x4, shown in the terminal.
+# The live simulation of the S-bend tube No.2, paced at real time x4, shown in the terminal.
 run: $(STAMP)
-	$(BIN)/capnav simulate --scenario pvc-straight --actuation rrma --oracle --live --pace 4
+	$(BIN)/capnav simulate --scenario tube-no2 --actuation rrma --oracle --live --pace 4
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

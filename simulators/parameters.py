@@ -142,8 +142,9 @@ class PhysicsParams:
     physics_dt_s: float = 0.004
     """Physics step. The roll is integrated implicitly in the magnetic stiffness and the
     friction by a velocity-level (Moreau) step, so the step is stable; oracle insertions
-    agree within 1 % in speed between 1, 2 and 4 ms (BENCHMARKS.md), and 4 ms still takes
-    a dozen steps per swing of a 1 Hz rocking field. The arm's servo ticks (2 or 8 ms) run
+    agree within 1.2 % in speed between 1, 2 and 4 ms, except CRMA in the colon, whose stiff
+    thread traction makes 1 ms 8 % faster (BENCHMARKS.md); 4 ms still takes a dozen steps
+    per swing of a 1 Hz rocking field. The arm's servo ticks (2 or 8 ms) run
     inside each step on their own schedule."""
 
     # --- derived quantities ----------------------------------------------------------------

@@ -29,7 +29,7 @@ from __future__ import annotations
 import bisect
 import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -78,7 +78,7 @@ class ContactReport:
 
     wall_load_N: float = 0.0
     axial_friction_N: float = 0.0
-    magnetic_force_N: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    magnetic_force_N: tuple[float, float, float] = (0.0, 0.0, 0.0)
     magnetic_axial_torque_Nm: float = 0.0
     axial_drive_N: float = 0.0
     """Axial load other than friction, drag and thread: magnetic, gravity, peristalsis, extra."""
@@ -348,7 +348,7 @@ class CapsulePhysics:
         self.contact = ContactReport(
             wall_load_N=wall_load,
             axial_friction_N=friction_axial,
-            magnetic_force_N=np.array(magnetic_force),
+            magnetic_force_N=magnetic_force,
             magnetic_axial_torque_Nm=magnetic_torque,
             axial_drive_N=axial,
             sticking=sticking,

@@ -104,7 +104,7 @@ def test_a_malformed_scenario_file_names_the_field(
 
 def test_bench_sim_reports_the_real_time_factor(tmp_path: Path) -> None:
     out = tmp_path / "bench.json"
-    assert main(["bench", "sim", "--seconds", "2", "--json", str(out)]) == 0
+    assert main(["bench", "sim", "--seconds", "2", "--repeats", "1", "--json", str(out)]) == 0
     figures = json.loads(out.read_text())
     assert figures["rtf"] > 0
     assert figures["frame_rate_hz"] == pytest.approx(100.0, rel=0.05)

@@ -21,8 +21,9 @@ def register(commands: Any) -> None:
     parser = commands.add_parser("bench", help="measure speed and accuracy figures")
     parser.add_argument("target", choices=["sim"], help="what to measure")
     parser.add_argument("--json", type=Path, default=None, metavar="OUT.json")
-    parser.add_argument("--scenario", default="tube-no2", help="for sim: the scenario to run")
+    parser.add_argument("--scenario", default="tube-no4", help="for sim: the scenario to run")
     parser.add_argument("--seconds", type=float, default=60.0, help="for sim: simulated seconds")
+    parser.add_argument("--repeats", type=int, default=3, help="for sim: runs, the median is kept")
     parser.set_defaults(run=run)
 
 
@@ -36,17 +37,9 @@ def machine() -> dict[str, Any]:
     }
 
 
-def bench_sim(scenario_name: str, seconds: float) -> dict[str, Any]:
-    """Real-time factor of the world with the full error model and 100 Hz sensor frames.
-
-    The RRMA oracle drives the actuator, so the arm, the motor, the rolling capsule and the
-    sensor sweep are all busy. Single process, single thread (numpy on 3-vectors and 80-sensor
-    arrays does not use BLAS threads).
-    """
-    if not seconds > 0:
-        raise ValueError(f"--seconds: expected a positive number, got {seconds}")
-    scenario = load_scenario(scenario_name)
-    world = World(scenario, Actuation.RRMA, seed=1)
+def _timed_oracle_run(scenario_name: str, seconds: float, seed: int) -> tuple[World, float, int]:
+    """Run the RRMA oracle with 100 Hz frames for ``seconds``; return the world, wall s, frames."""
+    world = World(load_scenario(scenario_name), Actuation.RRMA, seed=seed)
     controller = OracleController(world, Actuation.RRMA)
     frames = 0
     start = perf_seconds()
@@ -55,10 +48,27 @@ def bench_sim(scenario_name: str, seconds: float) -> dict[str, Any]:
         controller.update()
         t_next += controller.period_s
         frames += len(world.advance_to(t_next, frames=True))
-    wall = perf_seconds() - start
-    sim_s = world.t_s
+    return world, perf_seconds() - start, frames
 
-    # Per-part costs, measured on the same world afterwards.
+
+def bench_sim(scenario_name: str, seconds: float, repeats: int = 3) -> dict[str, Any]:
+    """Real-time factor of the world with the full error model and 100 Hz sensor frames.
+
+    The RRMA oracle drives the actuator through the longest tube, so the arm, the motor, the
+    rolling capsule and the sensor sweep are busy all along. One process, one thread (numpy
+    on 3-vectors and 80-sensor arrays does not use BLAS threads). The run is repeated with
+    different seeds and the median taken, because a shared VM's timing varies by 20 %.
+    """
+    if not seconds > 0:
+        raise ValueError(f"--seconds: expected a positive number, got {seconds}")
+    if repeats < 1:
+        raise ValueError(f"--repeats: expected at least 1, got {repeats}")
+    rtfs = []
+    for seed in range(repeats):
+        world, wall, frames = _timed_oracle_run(scenario_name, seconds, seed)
+        rtfs.append(world.t_s / wall)
+        sim_s = world.t_s
+    # Per-part costs, measured on the last world afterwards.
     step_times = []
     for _ in range(2000):
         t0 = perf_seconds()
@@ -71,17 +81,18 @@ def bench_sim(scenario_name: str, seconds: float) -> dict[str, Any]:
         frame_times.append(perf_seconds() - t0)
     return {
         "schema": "capnav.bench.sim/1",
-        "scenario": scenario.name,
+        "scenario": scenario_name,
         "actuation": "rrma",
+        "repeats": repeats,
         "sim_s": round(sim_s, 3),
-        "wall_s": round(wall, 3),
-        "rtf": round(sim_s / wall, 1),
+        "rtf": round(statistics.median(rtfs), 1),
+        "rtf_min": round(min(rtfs), 1),
+        "rtf_max": round(max(rtfs), 1),
         "frames": frames,
         "frame_rate_hz": round(frames / sim_s, 1),
         "physics_rate_hz": round(1.0 / world.dt_s, 1),
         "physics_step_us_median": round(statistics.median(step_times) * 1e6, 1),
         "frame_us_median": round(statistics.median(frame_times) * 1e6, 1),
-        "capsule_distance_mm": round(world.capsule.s_m * 1e3, 1),
         "note": "frame_us_median times one frame alone; in the run, frames are swept in "
         "batches per control period, which costs less per frame",
         "machine": machine(),
@@ -89,7 +100,7 @@ def bench_sim(scenario_name: str, seconds: float) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
-    result = bench_sim(args.scenario, args.seconds)
+    result = bench_sim(args.scenario, args.seconds, args.repeats)
     text = json.dumps(result, indent=2)
     print(text)
     if args.json is not None:
