@@ -1,0 +1,86 @@
+"""The simulated station: one world behind three devices, and its injected faults."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from drivers.errors import DeviceFaultError, DriverConnectionError, DriverTimeoutError
+from drivers.protocols import DeviceState
+from drivers.types import SensorFlag
+from simulators.clock import SimClock
+from simulators.environments import load_scenario
+from simulators.station import SimArmDevice, SimMagnetometerDevice, SimRotatorDevice, SimStation
+
+
+def _station() -> SimStation:
+    return SimStation(load_scenario("pvc-straight"), SimClock(pace=5.0), seed=2)
+
+
+@pytest.mark.asyncio
+async def test_the_three_devices_share_one_world() -> None:
+    station = _station()
+    motor, sensors = SimRotatorDevice(station), SimMagnetometerDevice(station)
+    try:
+        for device in (motor, sensors):
+            await device.connect()
+            await device.enable()
+        before = await sensors.read_frame()
+        await motor.command_speed(math.radians(360.0))
+        await station.clock.sleep_until(station.clock.now() + 0.3)
+        after = await sensors.read_frame()
+        # The actuator turned: the field the array sees changed by far more than noise.
+        assert abs(after.B_T - before.B_T).max() > 50e-6
+        assert after.t_s > before.t_s
+    finally:
+        await station.stop()
+
+
+@pytest.mark.asyncio
+async def test_injected_faults_reach_the_devices_with_a_reason() -> None:
+    station = _station()
+    arm, motor, sensors = (
+        SimArmDevice(station),
+        SimRotatorDevice(station),
+        SimMagnetometerDevice(station, frame_timeout_s=0.2),
+    )
+    try:
+        for device in (arm, motor, sensors):
+            await device.connect()
+            await device.enable()
+        state = await arm.read_state()
+        station.inject("arm_protective_stop")
+        with pytest.raises(DeviceFaultError, match="protective stop"):
+            await arm.servo_l(state.tcp_position_base_m, state.tcp_rotation_base)
+        assert arm.state is DeviceState.FAULT
+        station.inject("motor_fault")
+        motor_state = await motor.read_state()
+        assert motor_state.errors == ("over_temperature",)
+        assert motor.state is DeviceState.FAULT and "over_temperature" in (motor.fault_reason or "")
+        station.inject("sensor_dead:7")
+        frame = await sensors.read_frame()
+        while frame.flags[7] != SensorFlag.DEAD:  # frames queued before the fault
+            frame = await sensors.read_frame()
+        assert frame.B_T[7].tolist() == [0.0, 0.0, 0.0]
+        station.inject("sensor_silence")
+        sensors.station.frames.clear()
+        with pytest.raises(DriverTimeoutError):
+            await sensors.read_frame()
+        station.inject("arm_disconnect")
+        with pytest.raises(DriverConnectionError):
+            await arm.read_state()
+        station.clear()
+        await arm.disable()
+        assert arm.state is DeviceState.CONNECTED
+    finally:
+        await station.stop()
+
+
+def test_unknown_faults_are_refused() -> None:
+    station = _station()
+    with pytest.raises(ValueError, match="fault"):
+        station.inject("meteor")
+    with pytest.raises(ValueError, match="sensor index"):
+        station.inject("sensor_dead:80")
+    assert station.faults == set() and station.dead_sensors == set()
