@@ -6,7 +6,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from server.commands import bench, simulate
+from server.commands import bench, calibrate, simulate
 
 
 class CommandError(Exception):
@@ -21,6 +21,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     simulate.register(commands)
     bench.register(commands)
+    calibrate.register(commands)
     return parser
 
 
