@@ -216,8 +216,10 @@ class SensorParams:
     background_spread_uT: float = 3.0
     """[A] per-sensor deviation of the static background (steel in the bed, the building)."""
     sweep_s: float = 0.008
-    """[A] time to read all sensors once: 10 buses × 8 sensors at ~1 ms per 7-byte read, so
-    sensors are sampled at different moments within each 10 ms frame."""
+    """[A] time to read all sensors once: 10 buses × 8 sensors at ~1 ms per read, as a
+    USB-I2C adapter like the paper's (Ginkgo) takes per transfer; a native 400 kHz i2c-dev bus
+    would take 4 ms (simulators/i2c_device.py's timing model). Sensors are therefore sampled
+    at different moments within each 10 ms frame; we keep the slower, more skewed figure."""
     sample_jitter_s: float = 1.0e-4
     """[A] random jitter of each sensor's sample instant: σ of a half-normal delay (a read
     never starts early), capped at half the slot spacing so reads on a bus keep their order."""
