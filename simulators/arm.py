@@ -442,11 +442,7 @@ class SimArm:
         mode = self._mode
         if mode in (_IDLE, _SETTLED):
             # At rest: only keep the servo phase.
-            u = self._until_tick - dt_s
-            if u < -_TICK_EPS_S:
-                period = self._period
-                u += period * math.ceil((-_TICK_EPS_S - u) / period)
-            self._until_tick = u
+            self._keep_phase(dt_s)
             return
         remaining = dt_s
         while True:
@@ -456,20 +452,27 @@ class SimArm:
                 if self._mode in (_IDLE, _SETTLED):
                     # Rested at this tick: nothing moves for the rest of the step (the
                     # ticks skipped meanwhile would have had nothing to do).
-                    u = self._until_tick - remaining
-                    if u < -_TICK_EPS_S:
-                        u += self._period * math.ceil((-_TICK_EPS_S - u) / self._period)
-                    self._until_tick = u
+                    self._keep_phase(remaining)
                     return
             h = remaining if remaining < self._until_tick else self._until_tick
             self._integrate(h)
             remaining -= h
             self._until_tick -= h
             if self._until_tick <= _TICK_EPS_S and self._stop_final:
-                # The last braking interval has ended: at rest, exactly.
+                # The last braking interval has ended: at rest, exactly; the rest of the
+                # step only keeps the servo phase.
                 self._rest()
+                self._keep_phase(remaining)
+                return
             if remaining <= _TICK_EPS_S:
                 return
+
+    def _keep_phase(self, dt_s: float) -> None:
+        """Advance the servo phase by ``dt_s`` while nothing moves."""
+        u = self._until_tick - dt_s
+        if u < -_TICK_EPS_S:
+            u += self._period * math.ceil((-_TICK_EPS_S - u) / self._period)
+        self._until_tick = u
 
     def _integrate(self, h: float) -> None:
         """Move over ``h`` s at the current tick's constant accelerations."""

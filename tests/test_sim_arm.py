@@ -325,3 +325,16 @@ def test_bad_input_is_rejected_with_a_clear_error() -> None:
     assert arm.reachable(START)
     assert not arm.reachable([1.0, 0.0, 0.0])
     assert not arm.reachable([0.0, 0.1, 0.0])
+
+
+def test_stopping_with_steps_that_do_not_align_with_servo_ticks() -> None:
+    """Regression: a step ending after the last braking interval must rest, not tick again."""
+    arm = SimArm(ArmParams(), np.array([0.3, 0.1, 0.3]), np.eye(3))
+    arm.servo_l(np.array([0.35, 0.1, 0.3]), np.eye(3))
+    for _ in range(20):
+        arm.step(0.0013)
+    arm.stop()
+    for _ in range(2000):
+        arm.step(0.0013)
+    np.testing.assert_allclose(arm.velocity_base, 0.0, atol=0.0)
+    assert not arm.protective_stop
