@@ -6,11 +6,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from server.commands import bench, calibrate, simulate
-
-
-class CommandError(Exception):
-    """A user-facing failure: printed as one line, exit status 2."""
+from server.commands import bench, calibrate, hwcheck, simulate
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -22,6 +18,7 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.register(commands)
     bench.register(commands)
     calibrate.register(commands)
+    hwcheck.register(commands)
     return parser
 
 

@@ -72,9 +72,8 @@ class SimMagnetometersConfig(_Strict):
 class AK8963MagnetometersConfig(_Strict):
     implementation: Literal["ak8963"]
     layout: Path = Path("deploy/magnetometer-layout.json")
-    """Each sensor's position and its bus, multiplexer and channel."""
-    max_dead: int = Field(default=8, ge=0)
-    """More sensors than this failing to answer at connect is an error."""
+    """Each sensor's position and its bus, multiplexer and channel, and how many sensors may
+    fail to answer at connect (``max_dead``)."""
 
 
 ArmConfig = Annotated[SimArmConfig | URArmConfig, Field(discriminator="implementation")]
