@@ -109,3 +109,15 @@ def test_bench_sim_reports_the_real_time_factor(tmp_path: Path) -> None:
     assert figures["rtf"] > 0
     assert figures["frame_rate_hz"] == pytest.approx(100.0, rel=0.05)
     assert {"physics_step_us_median", "frame_us_median", "machine"} <= figures.keys()
+
+
+def test_bench_drivers_reports_round_trips_and_the_modelled_sweep() -> None:
+    from server.commands.bench_drivers import bench_drivers
+
+    figures = bench_drivers(round_trips=50, frames=5)
+    assert set(figures["rmd_round_trip"]) == {"v1", "v4"}
+    assert figures["rmd_round_trip"]["v4"]["n"] == 50
+    sweep = figures["ak8963_sweep"]
+    # The bus-timing model is deterministic: 10 parallel buses of 8 sensors fit a 100 Hz
+    # frame, one bus of 80 does not.
+    assert sweep["sweep_ms_max"] < sweep["frame_budget_ms"] < sweep["single_bus_sweep_ms_model"]

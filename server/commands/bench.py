@@ -19,7 +19,7 @@ from simulators.world import Actuation, World
 
 def register(commands: Any) -> None:
     parser = commands.add_parser("bench", help="measure speed and accuracy figures")
-    parser.add_argument("target", choices=["sim"], help="what to measure")
+    parser.add_argument("target", choices=["sim", "drivers"], help="what to measure")
     parser.add_argument("--json", type=Path, default=None, metavar="OUT.json")
     parser.add_argument("--scenario", default="tube-no4", help="for sim: the scenario to run")
     parser.add_argument("--seconds", type=float, default=60.0, help="for sim: simulated seconds")
@@ -100,6 +100,15 @@ def bench_sim(scenario_name: str, seconds: float, repeats: int = 3) -> dict[str,
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.target == "drivers":
+        from server.commands.bench_drivers import bench_drivers
+
+        drivers = bench_drivers()
+        text = json.dumps(drivers, indent=2)
+        print(text)
+        if args.json is not None:
+            args.json.write_text(text + "\n", encoding="utf-8")
+        return 0
     result = bench_sim(args.scenario, args.seconds, args.repeats)
     text = json.dumps(result, indent=2)
     print(text)
