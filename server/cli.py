@@ -6,7 +6,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from server.commands import bench, calibrate, hwcheck, simulate
+from server.commands import bench, calibrate, hwcheck, localize, simulate
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -19,6 +19,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.register(commands)
     calibrate.register(commands)
     hwcheck.register(commands)
+    localize.register(commands)
     return parser
 
 

@@ -112,10 +112,12 @@ class World:
         self.sensors = SimMagnetometerArray(scenario.sensors, self.ring, sensor_rng)
         self.frame_period_s = 1.0 / scenario.sensors.rate_hz
         self._next_frame_t = 0.0
-        self._frame_latency_s = scenario.sensors.sweep_s + 5.0 * scenario.sensors.sample_jitter_s
+        # A frame is swept once its last sample instant has a recorded step after it.
+        self._frame_latency_s = (
+            scenario.sensors.sweep_s + 5.0 * scenario.sensors.sample_jitter_s + self.dt_s
+        )
         self._rows = np.zeros((_HISTORY_CAPACITY, 16))
         self._count = 0
-        self._record()
 
     # ------------------------------------------------------------------ state
     @property
@@ -143,11 +145,14 @@ class World:
     def step(self) -> None:
         """Advance the arm, the motor and the capsule by one physics step."""
         dt = self.dt_s
-        self.arm.step(dt)
-        self.motor.step(dt)
+        t = self.t_s
+        # Everything is recorded at the step's start, the instant the capsule's step acted
+        # on: its pose then (pose_floats) and the actuator's then, which drives the step.
         pose = self.actuator_pose()
         self.capsule.step(dt, pose.center_m, pose.moment_Am2)
-        self._record(pose)
+        self._record(t, self.capsule.pose_floats, pose)
+        self.arm.step(dt)
+        self.motor.step(dt)
 
     def advance_to(self, t_s: float, frames: bool = True) -> list[MagFrame]:
         """Step until ``t_s``; return the magnetometer frames completed on the way."""
@@ -165,17 +170,12 @@ class World:
                 self._next_frame_t = math.ceil(self.t_s / self.frame_period_s) * self.frame_period_s
         return self._measure_many(np.array(due)) if due else []
 
-    def _record(self, pose: MagnetPose | None = None) -> None:
+    def _record(self, t_s: float, capsule: tuple[float, ...], pose: MagnetPose) -> None:
         if self._count == _HISTORY_CAPACITY:
             self._rows[:_HISTORY_KEEP] = self._rows[-_HISTORY_KEEP:]
             self._count = _HISTORY_KEEP
-        pose = pose or self.actuator_pose()
-        capsule = self.capsule.pose_floats
-        if not capsule:
-            state = self.capsule.state()
-            capsule = (*state.position.tolist(), *state.axis.tolist(), *state.moment_dir.tolist())
         self._rows[self._count] = (
-            self.t_s,
+            t_s,
             *capsule,
             *pose.center_m.tolist(),
             *pose.moment_Am2.tolist(),
