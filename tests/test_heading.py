@@ -391,3 +391,24 @@ def test_bad_input_is_refused() -> None:
     est.update(1.0, np.ones(3), None)
     with pytest.raises(ValueError, match="increase"):
         est.update(1.0, np.ones(3), None)
+
+
+def test_a_direction_hint_fixes_the_sign_before_any_motion() -> None:
+    """Rocking in place (no motion): without a hint the sign stays provisional; with the
+    lumen's direction as a hint it is known at once and points forward."""
+    axis = np.array([0.0, 1.0, 0.0])
+    results = {}
+    for hinted in (False, True):
+        estimator = HeadingEstimator()
+        if hinted:
+            estimator.set_direction_hint(np.array([0.2, 1.0, 0.1]))
+        for k in range(100):
+            angle = 0.5 * np.pi * np.sin(2 * np.pi * k / 100)
+            moment = np.array([np.cos(angle), 0.0, np.sin(angle)])
+            result = estimator.update(k * 0.01, moment, np.zeros(3))
+        results[hinted] = (estimator.sign_known, result.heading)
+    assert results[False][0] is False
+    known, heading = results[True]
+    assert known and heading is not None and heading @ axis > 0.99
+    with pytest.raises(ValueError, match="zero"):
+        HeadingEstimator().set_direction_hint(np.zeros(3))

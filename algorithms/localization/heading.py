@@ -101,6 +101,10 @@ _RATIO_LIST: list[float] = _RATIO.tolist()
 Vec3 = tuple[float, float, float]
 
 
+_HINT_MIN_COSINE = 0.5
+"""A direction hint sets the sign only if it lies within 60° of the fitted axis."""
+
+
 def sweep_from_eigenvalues(eigenvalues: FloatArray) -> float:
     """Equivalent uniformly swept arc of a set of moments, deg, from the eigenvalues of S.
 
@@ -193,6 +197,25 @@ class HeadingEstimator:
         self._reference: Vec3 | None = None  # the last output from the fit or the motion
         self._last_t = -math.inf
         self._sign_known = False
+        self._hint: Vec3 | None = None
+
+    def set_direction_hint(self, direction: FloatArray) -> None:
+        """Fix the sign from a known direction of the lumen instead of waiting for motion.
+
+        At the start of an insertion the operator knows which way the lumen runs; with the hint
+        the first fitted axis takes the sign with ``axis · direction > 0`` and the sign is known
+        from then on (continuity keeps it). A hint ⟂ to the axis says nothing and is ignored.
+
+        Parameters
+        ----------
+        direction : ndarray, shape (3,)
+            Any vector pointing roughly forward along the lumen.
+        """
+        x, y, z = _finite3(direction, "direction")
+        norm = math.sqrt(x * x + y * y + z * z)
+        if norm == 0.0:
+            raise ValueError("direction must not be zero")
+        self._hint = (x / norm, y / norm, z / norm)
 
     def reset(self) -> None:
         """Forget the samples, the heading and its sign."""
@@ -274,7 +297,13 @@ class HeadingEstimator:
     def _commit(self, axis: Vec3, v: Vec3 | None, sweep: float, source: str) -> HeadingResult:
         """Sign ``axis`` (continuity, or the motion while the sign is unknown) and keep it."""
         flip = False
-        sign = self._sign_from_motion(axis) if not self._sign_known and v is not None else 0.0
+        sign = 0.0
+        if not self._sign_known and self._hint is not None:
+            along = _dot(axis, self._hint)
+            if abs(along) > _HINT_MIN_COSINE:
+                sign = 1.0 if along > 0.0 else -1.0
+        if sign == 0.0 and not self._sign_known and v is not None:
+            sign = self._sign_from_motion(axis)
         if sign != 0.0:
             self._sign_known = True
             flip = sign < 0.0

@@ -334,6 +334,10 @@ class Tracker:
         self._frame: tuple[FloatArray, IntArray] = (np.zeros((0, 3)), np.zeros(0, dtype=np.intp))
         self.reset()
 
+    def hint_direction(self, direction: np.ndarray) -> None:
+        """Tell the heading estimator which way the lumen runs (the sign of the heading)."""
+        self._heading.set_direction_hint(direction)
+
     def reset(self) -> None:
         """Forget the track, the actuator correction, the learnt sensor calibration, the
         heading and the velocity."""

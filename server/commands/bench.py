@@ -19,7 +19,9 @@ from simulators.world import Actuation, World
 
 def register(commands: Any) -> None:
     parser = commands.add_parser("bench", help="measure speed and accuracy figures")
-    parser.add_argument("target", choices=["sim", "drivers"], help="what to measure")
+    parser.add_argument(
+        "target", choices=["sim", "localization", "drivers"], help="what to measure"
+    )
     parser.add_argument("--json", type=Path, default=None, metavar="OUT.json")
     parser.add_argument("--scenario", default="tube-no4", help="for sim: the scenario to run")
     parser.add_argument("--seconds", type=float, default=60.0, help="for sim: simulated seconds")
@@ -99,16 +101,23 @@ def bench_sim(scenario_name: str, seconds: float, repeats: int = 3) -> dict[str,
     }
 
 
+def _report(figures: dict[str, Any], path: Path | None) -> int:
+    text = json.dumps(figures, indent=2)
+    print(text)
+    if path is not None:
+        path.write_text(text + "\n", encoding="utf-8")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     if args.target == "drivers":
         from server.commands.bench_drivers import bench_drivers
 
-        drivers = bench_drivers()
-        text = json.dumps(drivers, indent=2)
-        print(text)
-        if args.json is not None:
-            args.json.write_text(text + "\n", encoding="utf-8")
-        return 0
+        return _report(bench_drivers(), args.json)
+    if args.target == "localization":
+        from server.commands.bench_localization import bench_localization
+
+        return _report(bench_localization(), args.json)
     result = bench_sim(args.scenario, args.seconds, args.repeats)
     text = json.dumps(result, indent=2)
     print(text)
