@@ -412,3 +412,20 @@ def test_a_direction_hint_fixes_the_sign_before_any_motion() -> None:
     assert known and heading is not None and heading @ axis > 0.99
     with pytest.raises(ValueError, match="zero"):
         HeadingEstimator().set_direction_hint(np.zeros(3))
+
+
+def test_velocity_noise_across_the_lumen_does_not_turn_a_known_heading() -> None:
+    """Once the axis is known from rolling, a slow capsule whose velocity estimate points 60°
+    off (noise, high above the array) keeps its heading: the lumen does not turn like that."""
+    estimator = HeadingEstimator()
+    estimator.set_direction_hint(np.array([1.0, 0.0, 0.0]))
+    t = 0.0
+    for k in range(100):  # rocking about x: the axis is x
+        angle = 0.5 * np.pi * np.sin(2 * np.pi * k / 100)
+        estimator.update(t, np.array([0.0, np.cos(angle), np.sin(angle)]), np.zeros(3))
+        t += 0.01
+    off_axis = 0.004 * np.array([np.cos(np.radians(60)), np.sin(np.radians(60)), 0.0])
+    for _ in range(200):  # no rolling, steady "motion" 60° off the axis
+        result = estimator.update(t, np.array([0.0, 0.0, 1.0]), off_axis)
+        t += 0.01
+    assert result.heading is not None and result.heading @ np.array([1.0, 0.0, 0.0]) > np.cos(np.radians(30))

@@ -101,6 +101,8 @@ _RATIO_LIST: list[float] = _RATIO.tolist()
 Vec3 = tuple[float, float, float]
 
 
+_MOTION_MAX_TURN_COSINE = math.cos(math.radians(30.0))
+"""A heading from the motion may differ from the last good heading by at most 30°."""
 _HINT_MIN_COSINE = 0.5
 """A direction hint sets the sign only if it lies within 60° of the fitted axis."""
 
@@ -279,7 +281,13 @@ class HeadingEstimator:
 
         if v is not None and math.sqrt(_dot(v, v)) > self.min_speed_m_s:
             axis = self._motion_axis(m)
-            if axis is not None:
+            # The capsule's axis follows the lumen, which does not turn by tens of degrees
+            # between two fits: a motion axis far from the last good heading is velocity
+            # noise (a slow capsule high above the array), not a bend.
+            if axis is not None and (
+                self._reference is None
+                or abs(_dot(axis, self._reference)) >= _MOTION_MAX_TURN_COSINE
+            ):
                 return self._commit(axis, v, sweep, "motion")
 
         if self._reference is None:

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from algorithms.localization import ArrayModel, Tracker, TrackerConfig, initialise
+from algorithms.localization import tracker as tracker_module
 from algorithms.localization.report_history import ActuatorReportHistory
 from drivers.clock import perf_seconds
 from simulators.environments import Scenario, Tube
@@ -68,8 +69,42 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     return math.degrees(math.acos(max(-1.0, min(1.0, float(a @ b)))))
 
 
+class _SolveTimer:
+    """Wraps the tracker's Levenberg–Marquardt call to time the solves alone (the tracker
+    itself never reads a clock: algorithms take time as an argument)."""
+
+    def __init__(self) -> None:
+        self.elapsed_s = 0.0
+        self._solve = tracker_module.solve_problem
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        start = perf_seconds()
+        try:
+            return self._solve(*args, **kwargs)
+        finally:
+            self.elapsed_s += perf_seconds() - start
+
+    def __enter__(self) -> _SolveTimer:
+        tracker_module.solve_problem = self
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        tracker_module.solve_problem = self._solve
+
+    def take(self) -> float:
+        elapsed, self.elapsed_s = self.elapsed_s, 0.0
+        return elapsed
+
+
 def _run(
     scenario: Scenario, distance_m: float, seed: int, seconds: float
+) -> dict[str, list[float]]:
+    with _SolveTimer() as timer:
+        return _run_timed(scenario, distance_m, seed, seconds, timer)
+
+
+def _run_timed(
+    scenario: Scenario, distance_m: float, seed: int, seconds: float, timer: _SolveTimer
 ) -> dict[str, list[float]]:
     world = World(scenario, Actuation.RRMA, seed=seed)
     sensors = world.sensors
@@ -88,6 +123,9 @@ def _run(
         "subarray": Tracker(model),
         "full": Tracker(model, TrackerConfig(use_subarray=False)),
     }
+    # The operator knows which way the lumen runs at the start: it signs the heading.
+    for tracker in trackers.values():
+        tracker.hint_direction(scenario.tube.sample(0.0).tangent)
     controller = OracleController(world, Actuation.RRMA, OracleSettings(distance_m=distance_m))
     reports = ActuatorReportHistory(capacity=512)
     truth = ActuatorReportHistory(capacity=512)  # reused for the true capsule pose
@@ -103,9 +141,13 @@ def _run(
         for k in (
             "position_mm",
             "moment_deg",
+            "full_position_mm",
+            "full_moment_deg",
             "heading_deg",
             "subarray_ms",
             "full_ms",
+            "subarray_solve_ms",
+            "full_solve_ms",
             "init_ms",
             "lost",
             "t_s",
@@ -124,10 +166,12 @@ def _run(
             centers, moments = reports.at(frame.sample_t_s)
             estimates = {}
             for name, tracker in trackers.items():
+                timer.take()
                 start = perf_seconds()
                 estimates[name] = tracker.update(
                     frame.t_s, frame.B_T, frame.usable, centers, moments
                 )
+                out[f"{name}_solve_ms"].append(timer.take() * 1e3)
                 out[f"{name}_ms"].append((perf_seconds() - start) * 1e3)
             if frame_count % 100 == 10:
                 start = perf_seconds()
@@ -146,6 +190,11 @@ def _run(
                 float(np.linalg.norm(estimate.position_m - position[0])) * 1e3
             )
             out["moment_deg"].append(_angle_deg(estimate.moment_dir, moment_dir))
+            full = estimates["full"]
+            if full.status.has_estimate:
+                error = float(np.linalg.norm(full.position_m - position[0])) * 1e3
+                out["full_position_mm"].append(error)
+                out["full_moment_deg"].append(_angle_deg(full.moment_dir, moment_dir))
             if estimate.heading is not None:
                 axis = world.capsule.state().axis
                 out["heading_deg"].append(_angle_deg(estimate.heading, axis))
@@ -197,6 +246,8 @@ def bench_localization(seconds: float = 4.0, seed: int = 0) -> dict[str, Any]:
             "frames": len(merged["lost"]),
             "position_rmse_mm": round(_rms(merged["position_mm"]), 3),
             "position_p95_mm": round(_p(merged["position_mm"], 95), 3),
+            "full_array_position_rmse_mm": round(_rms(merged["full_position_mm"]), 3),
+            "full_array_moment_rmse_deg": round(_rms(merged["full_moment_deg"]), 3),
             "moment_rmse_deg": round(_rms(merged["moment_deg"]), 3),
             "moment_p95_deg": round(_p(merged["moment_deg"], 95), 3),
             "heading_rmse_deg": round(_rms(merged["heading_deg"]), 3),
@@ -207,6 +258,10 @@ def bench_localization(seconds: float = 4.0, seed: int = 0) -> dict[str, Any]:
             "subarray_update_ms_p99": round(_p(merged["subarray_ms"], 99), 3),
             "full_update_ms_median": round(statistics.median(merged["full_ms"]), 3),
             "full_update_ms_p99": round(_p(merged["full_ms"], 99), 3),
+            "subarray_solve_ms_median": round(statistics.median(merged["subarray_solve_ms"]), 3),
+            "subarray_solve_ms_p99": round(_p(merged["subarray_solve_ms"], 99), 3),
+            "full_solve_ms_median": round(statistics.median(merged["full_solve_ms"]), 3),
+            "full_solve_ms_p99": round(_p(merged["full_solve_ms"], 99), 3),
             "init_ms_median": round(statistics.median(merged["init_ms"]), 2),
             "init_ms_max": round(max(merged["init_ms"]), 2),
         }
