@@ -53,7 +53,9 @@ from drivers.errors import (
     DriverTimeoutError,
     DriverUnavailableError,
 )
+from drivers.poses import proper_rotation_floats
 from drivers.protocols import ArmState, DeviceInfo, DeviceState
+from drivers.ur_worker import SAFETY_MODES as _SAFETY_MODES
 
 _log = logging.getLogger(__name__)
 
@@ -64,21 +66,6 @@ _ERRORS: dict[str, type[DriverError]] = {
     "fault": DeviceFaultError,
     "state": DriverStateError,
     "unavailable": DriverUnavailableError,
-}
-_SAFETY_MODES = {
-    1: "NORMAL",
-    2: "REDUCED",
-    3: "PROTECTIVE_STOP",
-    4: "RECOVERY",
-    5: "SAFEGUARD_STOP",
-    6: "SYSTEM_EMERGENCY_STOP",
-    7: "ROBOT_EMERGENCY_STOP",
-    8: "VIOLATION",
-    9: "FAULT",
-    10: "VALIDATE_JOINT_ID",
-    11: "UNDEFINED_SAFETY_MODE",
-    12: "AUTOMATIC_MODE_SAFEGUARD_STOP",
-    13: "SYSTEM_THREE_POSITION_ENABLING_STOP",
 }
 _STOPPING_SAFETY_MODES = frozenset({3, 5, 6, 7, 8, 9, 12, 13})
 _ROBOT_MODES = {
@@ -94,7 +81,6 @@ _ROBOT_MODES = {
     8: "UPDATING_FIRMWARE",
 }
 _CB3_MAJOR = 3
-_ROTATION_TOLERANCE = 1e-6
 """|RᵀR − I| allowed in a servo target: far above float round-off of a composed rotation,
 far below any orientation that matters to the magnet."""
 _TREE_ROOT = str(Path(__file__).resolve().parent.parent)
@@ -703,23 +689,8 @@ def matrix_to_rotvec(rotation: Any) -> list[float]:
 
     Raises ValueError for anything that is not a finite proper rotation (3, 3).
     """
-    r = np.asarray(rotation, dtype=float)
-    if r.shape != (3, 3):
-        raise ValueError(f"rotation_base: expected a (3, 3) rotation matrix, got shape {r.shape}")
-    (a, b, c), (d, e, f), (g, h, i) = r.tolist()
-    err = max(
-        abs(a * a + d * d + g * g - 1.0),
-        abs(b * b + e * e + h * h - 1.0),
-        abs(c * c + f * f + i * i - 1.0),
-        abs(a * b + d * e + g * h),
-        abs(a * c + d * f + g * i),
-        abs(b * c + e * f + h * i),
-    )
-    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
-    if not (err <= _ROTATION_TOLERANCE and det > 0.0):
-        raise ValueError(
-            f"rotation_base: not a finite proper rotation (|RᵀR − I| = {err:.1e}, det {det:.3f})"
-        )
+    a, b, c, d, e, f, g, h, i = proper_rotation_floats(rotation, "rotation_base")
+    r = np.array(((a, b, c), (d, e, f), (g, h, i)))
     vx, vy, vz = 0.5 * (h - f), 0.5 * (c - g), 0.5 * (d - b)
     cos_t = max(-1.0, min(1.0, 0.5 * (a + e + i - 1.0)))
     sin_t = math.sqrt(vx * vx + vy * vy + vz * vz)

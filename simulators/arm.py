@@ -47,6 +47,7 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from drivers.poses import proper_rotation_floats
 from simulators.parameters import ArmParams
 
 FloatArray = NDArray[np.float64]
@@ -201,29 +202,8 @@ def rotation_to_rotvec(rotation: ArrayLike) -> FloatArray:
 
 
 def _as_rotation(rotation: ArrayLike, name: str) -> Mat9:
-    """Validate a rotation matrix and return it row-major as 9 floats (re-orthonormalised).
-
-    Plain floats: this runs for every streamed target.
-    """
-    r = np.asarray(rotation, dtype=float)
-    if r.shape != (3, 3):
-        raise ValueError(f"{name}: expected a (3, 3) rotation matrix, got shape {r.shape}")
-    (a, b, c), (d, e, f), (g, h, i) = r.tolist()
-    # RᵀR − I and det R; NaN or inf fail the comparisons below.
-    err = max(
-        abs(a * a + d * d + g * g - 1.0),
-        abs(b * b + e * e + h * h - 1.0),
-        abs(c * c + f * f + i * i - 1.0),
-        abs(a * b + d * e + g * h),
-        abs(a * c + d * f + g * i),
-        abs(b * c + e * f + h * i),
-    )
-    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
-    if not (err <= 1e-6 and det > 0.0):
-        raise ValueError(
-            f"{name}: not a finite proper rotation matrix (|RᵀR − I| = {err:.1e}, det {det:.3f})"
-        )
-    return _orthonormalise9((a, b, c, d, e, f, g, h, i))
+    """Validate a rotation matrix and return it row-major as 9 floats (re-orthonormalised)."""
+    return _orthonormalise9(proper_rotation_floats(rotation, name))  # type: ignore[arg-type]
 
 
 def _as_position(position: ArrayLike, name: str) -> tuple[float, float, float]:
