@@ -428,4 +428,5 @@ def test_velocity_noise_across_the_lumen_does_not_turn_a_known_heading() -> None
     for _ in range(200):  # no rolling, steady "motion" 60° off the axis
         result = estimator.update(t, np.array([0.0, 0.0, 1.0]), off_axis)
         t += 0.01
-    assert result.heading is not None and result.heading @ np.array([1.0, 0.0, 0.0]) > np.cos(np.radians(30))
+    assert result.heading is not None
+    assert result.heading @ np.array([1.0, 0.0, 0.0]) > np.cos(np.radians(30))
