@@ -1,0 +1,268 @@
+"""Automatic propulsion (AP, the paper's Algorithm 2): keep the actuator leaning ahead of the
+capsule in its direction of travel, adapt that direction to the capsule's estimated motion, and
+recover when it stalls (ref §6 [A law]; the paper's own law was not retrievable).
+
+Each step takes the *estimated* capsule pose and velocity (from the localizer, never the truth):
+
+1. **Heading.** The estimated heading ĥ has an arbitrary sign; it is flipped to agree with the
+   previous forward axis (continuity), and the travel direction is d̂ = ±ĥ (forward/backward).
+   With v_h = v·d̂ the speed along it and w = clip(v_h/v_ref, 0, 1), the actuator heading is
+   ĥ_a = normalize((1−w) d̂ + w v̂): it follows the actual motion when the capsule moves (round
+   a bend) and the axis when it does not. Backward motion relative to d̂ gives w = 0.
+2. **Speed governor.** Above v_max the lead angle β falls, below v_slow it rises, at a rate.
+3. **Stall.** If v_h stays below the stall speed for the stall time, β rises by a step (up to
+   β_max); once at β_max, the heading is swept ±15° (alternating) about the vertical, a new
+   offset every stall time, until the capsule moves again, when the sweep ends.
+4. **Command.** p_a = p_c + d[sin β ĥ_a + cos β ẑ] (:func:`lead_placement`); the strategy
+   (RRMA by default) gives the shaft axis that rolls the capsule about its own axis and the
+   motor target.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from algorithms.actuation import lead_placement
+from algorithms.actuation_force import ActuationStrategy, ActuatorCommand
+
+FloatArray = NDArray[np.float64]
+
+PropulsionState = Literal["propel", "stalled", "sweep"]
+
+_UP = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True)
+class PropulsionSettings:
+    """Parameters of the AP law; all [A] (ref §6 gives the form, not the values)."""
+
+    distance_m: float = 0.15
+    """[A] actuator–capsule centre distance (ref §3.2: 12–20 cm)."""
+    lead_angle_deg: float = 30.0
+    """[A] initial lead angle β (ref §3.2 table: 30° gives (18, 46) mN at 15 cm)."""
+    min_lead_angle_deg: float = 0.0
+    """[A] the governor never leans the actuator backward."""
+    max_lead_angle_deg: float = 45.0
+    """[A] largest lead angle (ref §6: "raise β by 10° (up to 45°)")."""
+    v_ref_mm_s: float = 2.0
+    """[A] speed along the travel direction at which the actuator heading fully follows the
+    velocity direction: comfortably above the velocity filter's ~0.4 mm/s noise."""
+    v_max_mm_s: float = 10.0
+    """[A] above this speed the governor lowers β (the oracle's speed cap next to a patient)."""
+    v_slow_mm_s: float = 1.0
+    """[A] below this speed the governor raises β."""
+    governor_rate_deg_s: float = 2.0
+    """[A] rate at which the governor changes β, deg/s: slow next to the stall step, so the
+    steps dominate recovery and the governor only trims."""
+    stall_speed_mm_s: float = 0.5
+    """[A] ref §6: the capsule counts as stalled below 0.5 mm/s along the travel direction..."""
+    stall_time_s: float = 2.0
+    """[A] ...for this long (ref §6); also the dwell at each sweep heading."""
+    stall_lead_step_deg: float = 10.0
+    """[A] ref §6: β rises by this much at each stall."""
+    sweep_deg: float = 15.0
+    """[A] ref §6: the heading sweep offset, alternating +/−."""
+    strategy: ActuationStrategy = field(default_factory=ActuationStrategy)
+    """The actuation method (RRMA, ±90° at 1 Hz by default [A], ref §4)."""
+
+    def __post_init__(self) -> None:
+        if not self.distance_m > 0.0:
+            raise ValueError("distance_m: must be positive")
+        if not 0.0 <= self.min_lead_angle_deg <= self.max_lead_angle_deg < 90.0:
+            raise ValueError("lead angles: need 0 <= min_lead_angle_deg <= max_lead_angle_deg < 90")
+        if not self.v_ref_mm_s > 0.0 or not self.stall_time_s > 0.0:
+            raise ValueError("v_ref_mm_s and stall_time_s must be positive")
+
+
+@dataclass(frozen=True)
+class PropulsionStep:
+    """What one AP step decided, besides the command (for logs and the UI)."""
+
+    command: ActuatorCommand
+    state: PropulsionState
+    lead_angle_rad: float
+    heading: FloatArray
+    """(3,) actuator heading ĥ_a actually used (after the sweep offset)."""
+    travel_dir: FloatArray
+    """(3,) travel direction d̂ (forward axis times the direction)."""
+    speed_along_m_s: float
+    """v_h, m/s."""
+    sweep_offset_rad: float
+
+
+def _rotate_about_up(v: FloatArray, angle: float) -> FloatArray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
+
+
+def _unit_or_none(v: FloatArray | None, name: str) -> FloatArray | None:
+    if v is None:
+        return None
+    a = np.asarray(v, dtype=float)
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: expected 3 finite numbers or None, got {v!r}")
+    n = float(np.linalg.norm(a))
+    return a / n if n > 1e-12 else None
+
+
+class AutomaticPropulsion:
+    """The AP state machine; step it at the control rate (10–50 Hz).
+
+    Parameters
+    ----------
+    initial_direction : ndarray, shape (3,)
+        The capsule's forward axis before the localizer has a heading (and the reference that
+        fixes the heading's sign).
+    direction : {+1, −1}
+        Forward or backward along the forward axis.
+    settings : PropulsionSettings, optional
+    """
+
+    def __init__(
+        self,
+        initial_direction: FloatArray,
+        direction: int = 1,
+        settings: PropulsionSettings | None = None,
+    ) -> None:
+        if direction not in (1, -1):
+            raise ValueError(f"direction: expected +1 or -1, got {direction!r}")
+        axis = _unit_or_none(initial_direction, "initial_direction")
+        if axis is None:
+            raise ValueError("initial_direction: must not be zero")
+        self.settings = settings or PropulsionSettings()
+        self.direction = direction
+        self._forward = axis
+        cfg = self.settings
+        self._beta = math.radians(cfg.lead_angle_deg)
+        self._beta_min = math.radians(cfg.min_lead_angle_deg)
+        self._beta_max = math.radians(cfg.max_lead_angle_deg)
+        self._state: PropulsionState = "propel"
+        self._slow_since: float | None = None
+        self._sweep_index = 0
+        self._last_t: float | None = None
+        self._moment_sign: int | None = None
+
+    @property
+    def state(self) -> PropulsionState:
+        return self._state
+
+    @property
+    def lead_angle_rad(self) -> float:
+        return self._beta
+
+    def set_direction(self, direction: int) -> None:
+        """Switch between forward (+1) and backward (−1); the stall history restarts."""
+        if direction not in (1, -1):
+            raise ValueError(f"direction: expected +1 or -1, got {direction!r}")
+        if direction != self.direction:
+            self.direction = direction
+            self._slow_since = None
+            self._sweep_index = 0
+            self._state = "propel"
+
+    def step(
+        self,
+        t_s: float,
+        position: FloatArray,
+        moment_dir: FloatArray | None,
+        heading: FloatArray | None,
+        velocity: FloatArray | None,
+    ) -> PropulsionStep:
+        """One AP step from the estimated capsule state.
+
+        Parameters
+        ----------
+        t_s : float
+            Time, s (monotonic between calls).
+        position : ndarray, shape (3,)
+            Estimated capsule centre, m.
+        moment_dir : ndarray, shape (3,), or None
+            Estimated capsule moment direction (for the actuator moment's sign).
+        heading : ndarray, shape (3,), or None
+            Estimated capsule axis (either sign), or None while unknown.
+        velocity : ndarray, shape (3,), or None
+            Estimated capsule velocity, m/s, or None while unknown (taken as zero).
+
+        Returns
+        -------
+        PropulsionStep
+        """
+        cfg = self.settings
+        p_c = np.asarray(position, dtype=float)
+        if p_c.shape != (3,) or not np.all(np.isfinite(p_c)):
+            raise ValueError(f"position: expected 3 finite numbers, got {position!r}")
+        if self._last_t is not None and t_s < self._last_t:
+            raise ValueError(f"t_s: went backward ({t_s} < {self._last_t})")
+        dt = 0.0 if self._last_t is None else t_s - self._last_t
+        self._last_t = t_s
+
+        h = _unit_or_none(heading, "heading")
+        if h is not None:
+            # The localizer's axis has no sign of its own: keep the one that continues ours.
+            self._forward = h if h @ self._forward >= 0.0 else -h
+        travel = self.direction * self._forward
+        v = np.zeros(3) if velocity is None else np.asarray(velocity, dtype=float)
+        if v.shape != (3,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"velocity: expected 3 finite numbers or None, got {velocity!r}")
+        v_h = float(v @ travel)
+        speed = float(np.linalg.norm(v))
+
+        # 1. heading adaptation
+        w = float(np.clip(v_h / (1e-3 * cfg.v_ref_mm_s), 0.0, 1.0))
+        blended = (1.0 - w) * travel + (w * v / speed if speed > 0.0 else 0.0)
+        n = float(np.linalg.norm(blended))
+        h_a = blended / n if n > 1e-9 else travel
+
+        # 2. speed governor
+        rate = math.radians(cfg.governor_rate_deg_s) * dt
+        if v_h > 1e-3 * cfg.v_max_mm_s:
+            self._beta = max(self._beta_min, self._beta - rate)
+        elif v_h < 1e-3 * cfg.v_slow_mm_s:
+            self._beta = min(self._beta_max, self._beta + rate)
+
+        # 3. stall detection and recovery
+        if v_h >= 1e-3 * cfg.stall_speed_mm_s:
+            self._slow_since = None
+            self._sweep_index = 0
+            self._state = "propel"
+        else:
+            if self._slow_since is None:
+                self._slow_since = t_s
+            elif t_s - self._slow_since >= cfg.stall_time_s:
+                self._slow_since = t_s
+                if self._beta < self._beta_max - 1e-9:
+                    step = math.radians(cfg.stall_lead_step_deg)
+                    self._beta = min(self._beta_max, self._beta + step)
+                    self._state = "stalled"
+                else:
+                    self._sweep_index += 1
+                    self._state = "sweep"
+        offset = 0.0
+        if self._sweep_index > 0:
+            sign = 1.0 if self._sweep_index % 2 == 1 else -1.0
+            offset = sign * math.radians(cfg.sweep_deg)
+            h_a = _rotate_about_up(h_a, offset)
+
+        # 4. command
+        if abs(float(h_a @ _UP)) > 0.999:
+            h_a = travel  # a vertical velocity says nothing about where to lean
+        center = lead_placement(p_c, h_a, cfg.distance_m, self._beta)
+        # Roll about the capsule's axis, oriented along the travel (sets the CRMA screw sense).
+        command = cfg.strategy.command(
+            t_s, p_c, travel, moment_dir, center, moment_sign_hint=self._moment_sign
+        )
+        self._moment_sign = command.moment_sign
+        return PropulsionStep(
+            command=command,
+            state=self._state,
+            lead_angle_rad=self._beta,
+            heading=h_a,
+            travel_dir=travel,
+            speed_along_m_s=v_h,
+            sweep_offset_rad=offset,
+        )

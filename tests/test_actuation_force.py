@@ -1,0 +1,238 @@
+"""Mean force over a rotation, force placement and the actuation strategies' commands."""
+
+from __future__ import annotations
+
+import math
+
+import magpylib as magpy
+import numpy as np
+import pytest
+
+from algorithms import magnetics
+from algorithms.actuation import actuator_spin_axis, field_rotation_axis
+from algorithms.actuation_force import (
+    ActuationStrategy,
+    PlacementLimits,
+    Profile,
+    mean_force_over_rotation,
+    place_actuator_for_force,
+    swing_frame,
+)
+
+M_A = 67.7  # A·m², the Ø50 mm N42 sphere (ref §1.2)
+M_C = 0.96  # A·m², the capsule ring (ref §1.2)
+X = np.array([1.0, 0.0, 0.0])
+
+
+def _lean(p_c: np.ndarray, d: float, beta: float, phi: float = 0.0) -> np.ndarray:
+    return p_c + d * np.array(
+        [math.sin(beta) * math.cos(phi), math.sin(beta) * math.sin(phi), math.cos(beta)]
+    )
+
+
+@pytest.mark.parametrize(
+    ("beta_deg", "fx_mN", "fz_mN", "b_min_mT", "b_max_mT"),
+    [(0.0, 0.0, 59.0, 2.0, 4.0), (30.0, 18.0, 46.0, 2.0, 3.0), (45.0, 26.0, 35.0, 2.0, 2.5)],
+)
+def test_mean_force_reproduces_the_reference_table(
+    beta_deg: float, fx_mN: float, fz_mN: float, b_min_mT: float, b_max_mT: float
+) -> None:
+    # ref §3.2: r = 15 cm, heading x, actuator above leaning forward by β, continuous spin.
+    # The table was computed with another implementation and rounded to 1 mN / 0.1 or 0.5 mT,
+    # so ±1 mN and ±0.1 mT cover the rounding alone.
+    p_c = np.zeros(3)
+    p_a = _lean(p_c, 0.15, math.radians(beta_deg))
+    spin = actuator_spin_axis((p_c - p_a) / 0.15, X)
+    out = mean_force_over_rotation(p_c, X, p_a, spin, M_A, M_C, "continuous")
+    assert out.force_N[0] * 1e3 == pytest.approx(fx_mN, abs=1.0)
+    assert out.force_N[1] == pytest.approx(0.0, abs=1e-9)  # mirror symmetry about y = 0
+    assert out.force_N[2] * 1e3 == pytest.approx(fz_mN, abs=1.0)
+    # The field turns about the heading, so B⊥ = B and the table's |B| range applies.
+    assert out.min_field_perp_T * 1e3 == pytest.approx(b_min_mT, abs=0.1)
+    assert out.max_field_perp_T * 1e3 == pytest.approx(b_max_mT, abs=0.1)
+    assert out.min_restoring_torque_Nm == pytest.approx(M_C * out.min_field_perp_T)
+    assert out.torque_about_axis_Nm == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("profile", ["continuous", "reciprocal", "static"])
+def test_mean_force_is_the_gradient_of_the_mean_roll_energy_from_magpylib(profile: Profile) -> None:
+    # For a moment that follows B⊥, F = |m_c| ∇|B⊥| (m̂ ⟂ â so m̂·∂B⊥ = m̂·∂B = (G m̂)).
+    # Here |B⊥| comes from magpylib's dipole and the gradient from central differences, holding
+    # the actuator's sampled moments fixed: an independent route to the same mean force.
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        p_c = np.array([0.02, -0.01, 0.08])
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        p_a = _lean(p_c, rng.uniform(0.12, 0.2), rng.uniform(0.0, 0.8), rng.uniform(-3, 3))
+        spin = actuator_spin_axis((p_c - p_a) / np.linalg.norm(p_c - p_a), axis)
+        n = 36
+        out = mean_force_over_rotation(
+            p_c,
+            axis,
+            p_a,
+            spin,
+            M_A,
+            M_C,
+            profile,
+            math.radians(90),
+            0.3,
+            samples=n,
+        )
+        e1, e2 = swing_frame((p_c - p_a) / np.linalg.norm(p_c - p_a), spin)
+        tau = np.arange(n) / n
+        psi = {
+            "continuous": 0.3 + 2 * np.pi * tau,
+            "reciprocal": 0.3 + math.radians(90) * np.sin(2 * np.pi * tau),
+            "static": np.array([0.3]),
+        }[profile]
+        moments = M_A * (np.cos(psi)[:, None] * e1 + np.sin(psi)[:, None] * e2)
+
+        def mean_b_perp(
+            p: np.ndarray,
+            moments: np.ndarray = moments,
+            p_a: np.ndarray = p_a,
+            axis: np.ndarray = axis,
+        ) -> float:
+            B = magpy.func.dipole_field(
+                "B",
+                observers=np.broadcast_to(p, moments.shape),
+                moments=moments,
+                positions=np.broadcast_to(p_a, moments.shape),
+                squeeze=False,
+            )
+            b_perp = B - (B @ axis)[:, None] * axis
+            return float(np.linalg.norm(b_perp, axis=1).mean())
+
+        h = 1e-5  # m: truncation ~h²·|∂³B| ≈ 1e-8 relative at 15 cm
+        grad = np.array(
+            [(mean_b_perp(p_c + h * e) - mean_b_perp(p_c - h * e)) / (2 * h) for e in np.eye(3)]
+        )
+        np.testing.assert_allclose(out.force_N, M_C * grad, rtol=1e-5, atol=1e-7)
+
+
+def test_the_force_does_not_depend_on_the_moment_sign_or_the_axis_sign() -> None:
+    p_c = np.zeros(3)
+    p_a = _lean(p_c, 0.15, 0.4, 0.5)
+    spin = actuator_spin_axis((p_c - p_a) / 0.15, X)
+    a = mean_force_over_rotation(p_c, X, p_a, spin, M_A, M_C, "static", center_angle_rad=0.2)
+    b = mean_force_over_rotation(
+        p_c, -X, p_a, spin, M_A, M_C, "static", center_angle_rad=0.2 + math.pi
+    )
+    np.testing.assert_allclose(a.force_N, b.force_N, rtol=1e-12)
+
+
+def test_mean_force_rejects_bad_input() -> None:
+    with pytest.raises(ValueError, match="capsule_axis"):
+        mean_force_over_rotation(np.zeros(3), np.zeros(3), X, X, M_A, M_C)
+    with pytest.raises(ValueError, match="profile"):
+        mean_force_over_rotation(np.zeros(3), X, X, X, M_A, M_C, "wobble")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="coincides"):
+        mean_force_over_rotation(np.zeros(3), X, np.zeros(3), X, M_A, M_C)
+
+
+@pytest.mark.parametrize("kind", ["RRMA", "CRMA", "DMA"])
+def test_placement_round_trip(kind: str) -> None:
+    strategy = ActuationStrategy(kind)  # type: ignore[arg-type]
+    p_c = np.array([0.05, 0.02, 0.09])
+    axis = np.array([0.8, 0.6, 0.0])
+    for d, beta, phi in [(0.16, 0.5, 0.6), (0.21, 0.15, -2.0), (0.13, 0.8, 0.1)]:
+        p_a = _lean(p_c, d, beta, phi)
+        spin = actuator_spin_axis((p_c - p_a) / d, axis)
+        force = mean_force_over_rotation(
+            p_c,
+            axis,
+            p_a,
+            spin,
+            M_A,
+            M_C,
+            strategy.profile,
+            strategy.rrma_amplitude_rad,
+            samples=36,
+        ).force_N
+        sol = place_actuator_for_force(p_c, axis, force, strategy, M_A, M_C)
+        assert sol.converged
+        # 1e-4 N on ~20–60 mN forces (∝ 1/d⁴) bounds the placement error to ~0.1 %.
+        assert sol.residual_N < 1e-6
+        np.testing.assert_allclose(sol.command.center_m, p_a, atol=1e-6)
+        assert sol.distance_m == pytest.approx(d, abs=1e-6)
+        assert sol.lead_angle_rad == pytest.approx(beta, abs=1e-5)
+        # The command rolls the capsule about its axis from the solved centre.
+        r_hat = (p_c - sol.command.center_m) / sol.distance_m
+        np.testing.assert_allclose(
+            field_rotation_axis(r_hat, sol.command.spin_axis), axis, atol=1e-9
+        )
+        assert sol.command.achieved_force_N is not None
+        np.testing.assert_allclose(sol.command.achieved_force_N, force, atol=1e-6)
+        # Warm start from the solution of a slightly different force.
+        again = place_actuator_for_force(p_c, axis, 1.03 * force, strategy, M_A, M_C, initial=sol)
+        assert again.converged
+
+
+def test_placement_respects_the_bounds_and_reports_unreachable_forces() -> None:
+    strategy = ActuationStrategy("RRMA")
+    p_c = np.array([0.0, 0.0, 0.08])
+    limits = PlacementLimits()
+    # Far too weak for 25 cm: the solver stops at the largest distance and says so.
+    weak = place_actuator_for_force(p_c, X, np.array([0.0, 0.0, 1e-4]), strategy, M_A, M_C)
+    assert weak.distance_m == pytest.approx(limits.max_distance_m, abs=1e-9)
+    assert not weak.converged
+    assert weak.residual_N > 1e-3
+    # Far too strong for 12 cm.
+    strong = place_actuator_for_force(p_c, X, np.array([0.0, 0.0, 1.0]), strategy, M_A, M_C)
+    assert strong.distance_m == pytest.approx(limits.min_distance_m, abs=1e-9)
+    assert not strong.converged
+    # A push away from the actuator (down) is never a mean attraction.
+    down = place_actuator_for_force(p_c, X, np.array([0.0, 0.0, -0.03]), strategy, M_A, M_C)
+    assert not down.converged
+    assert down.residual_N >= 0.03
+    # A low capsule with a high floor: the centre stays above the floor (penalty ~1 µm).
+    high = PlacementLimits(min_height_m=0.2)
+    low = place_actuator_for_force(
+        np.array([0.0, 0.0, 0.02]), X, np.array([0.03, 0.0, 0.02]), strategy, M_A, M_C, high
+    )
+    assert low.command.center_m[2] >= 0.2 - 1e-5
+    assert limits.min_distance_m - 1e-12 <= low.distance_m <= limits.max_distance_m + 1e-12
+
+
+def test_rrma_command_rocks_about_the_centre_moment() -> None:
+    strategy = ActuationStrategy("RRMA")
+    assert strategy.rrma_amplitude_rad == pytest.approx(math.pi / 2)
+    assert strategy.rrma_frequency_hz == 1.0
+    p_c = np.array([0.0, 0.0, 0.08])
+    p_a = _lean(p_c, 0.15, 0.5)
+    r_hat = (p_c - p_a) / 0.15
+    spin = actuator_spin_axis(r_hat, X)
+    along = r_hat - (r_hat @ spin) * spin
+    along /= np.linalg.norm(along)
+    field_of_along = magnetics.dipole_field(p_c - p_a, M_A * along)
+    psi0 = 1.234
+    for t in np.linspace(0.0, 2.0, 17):
+        cmd = strategy.command(t, p_c, X, field_of_along, p_a, psi0_rad=psi0)
+        swing = math.radians(90) * math.sin(2 * math.pi * t)
+        assert cmd.motor_mode == "position"
+        assert cmd.motor_target == pytest.approx(psi0 + swing)
+        assert cmd.moment_sign == 1  # the capsule moment agrees with the centre's field
+        np.testing.assert_allclose(cmd.moment_center_dir, along, atol=1e-12)
+        rotated = math.cos(swing) * along + math.sin(swing) * np.cross(spin, along)
+        np.testing.assert_allclose(cmd.moment_dir, rotated, atol=1e-12)
+    # A capsule moment the other way picks the opposite centre, so the capsule is not flipped.
+    flipped = strategy.command(0.0, p_c, X, -field_of_along, p_a)
+    assert flipped.moment_sign == -1
+    np.testing.assert_allclose(flipped.moment_center_dir, -along, atol=1e-12)
+    # With a hint, a moment at right angles (the swing's extreme) keeps the centre.
+    right = np.cross(X, field_of_along)
+    kept = strategy.command(0.0, p_c, X, right, p_a, moment_sign_hint=-1)
+    assert kept.moment_sign == -1
+
+
+def test_dma_holds_and_crma_spins() -> None:
+    p_c = np.zeros(3)
+    p_a = _lean(p_c, 0.15, 0.3)
+    dma = ActuationStrategy("DMA").command(3.7, p_c, X, None, p_a, psi0_rad=0.5)
+    assert (dma.motor_mode, dma.motor_target) == ("position", 0.5)
+    crma = ActuationStrategy("CRMA", crma_frequency_hz=1.5).command(3.7, p_c, X, None, p_a)
+    assert crma.motor_mode == "speed"
+    assert crma.motor_target == pytest.approx(2 * math.pi * 1.5)
+    with pytest.raises(ValueError, match="kind"):
+        ActuationStrategy("SPIN")  # type: ignore[arg-type]

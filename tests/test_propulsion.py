@@ -1,0 +1,146 @@
+"""Automatic propulsion against a tiny kinematic capsule that moves at the commanded lead."""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+import pytest
+
+from algorithms.actuation import field_rotation_axis
+from algorithms.propulsion import AutomaticPropulsion, PropulsionSettings, PropulsionStep
+
+X = np.array([1.0, 0.0, 0.0])
+RATE_HZ = 25.0
+GAIN_PER_S = 0.04
+"""The fake capsule's speed along its line per metre of horizontal actuator lead: 3 mm/s at
+15 cm and 30°, inside the governor's dead band (1–10 mm/s) so β is held there."""
+
+
+class Tick(NamedTuple):
+    t: float
+    p: np.ndarray
+    lead: float
+    step: PropulsionStep
+
+
+def _run(
+    ap: AutomaticPropulsion,
+    duration_s: float,
+    blocked: tuple[float, float] = (1.0, -1.0),
+    start: np.ndarray | None = None,
+    rng: np.random.Generator | None = None,
+) -> list[Tick]:
+    """Step AP against a capsule on the x line; it does not move inside ``blocked`` (x, m;
+    empty by default).
+
+    The heading is given with a random sign (the localizer's axis has none) and withheld for
+    the first 0.2 s; the velocity is the model's (the "estimate")."""
+    rng = rng or np.random.default_rng(0)
+    p = np.array([0.0, 0.0, 0.08]) if start is None else start.copy()
+    v = np.zeros(3)
+    log: list[Tick] = []
+    for k in range(int(duration_s * RATE_HZ)):
+        t = k / RATE_HZ
+        heading = None if t < 0.2 else X * rng.choice([-1.0, 1.0])
+        step = ap.step(t, p, np.array([0.0, 0.0, 1.0]), heading, v if t > 0 else None)
+        lead = float((step.command.center_m - p) @ X)
+        speed = 0.0 if blocked[0] <= p[0] <= blocked[1] else GAIN_PER_S * lead
+        v = speed * X
+        log.append(Tick(t, p.copy(), lead, step))
+        p = p + v / RATE_HZ
+    return log
+
+
+def test_free_capsule_is_led_forward_at_the_set_lead() -> None:
+    ap = AutomaticPropulsion(X)
+    log = _run(ap, 10.0)
+    assert all(entry.lead > 0.0 for entry in log)
+    assert log[-1].p[0] > 0.025  # ~3 mm/s for 10 s
+    cfg = ap.settings
+    assert ap.lead_angle_rad == pytest.approx(math.radians(cfg.lead_angle_deg))
+    last = log[-1].step
+    assert last.state == "propel"
+    # The field at the capsule rolls it about its own axis.
+    cmd = last.command
+    r = log[-1].p - cmd.center_m
+    r_hat = r / np.linalg.norm(r)
+    axis = field_rotation_axis(r_hat, cmd.spin_axis)
+    assert abs(axis @ X) == pytest.approx(1.0, abs=1e-9)
+    assert np.linalg.norm(r) == pytest.approx(cfg.distance_m)
+
+
+def test_stall_raises_the_lead_then_sweeps_the_heading_until_motion_resumes() -> None:
+    cfg = PropulsionSettings()
+    ap = AutomaticPropulsion(X, settings=cfg)
+    # Blocked from the start for 14 s worth of stepping, then free (the block ends at x = 0).
+    log = _run(ap, 16.0, blocked=(-1.0, 0.0))
+    beta = np.degrees([e.step.lead_angle_rad for e in log])
+    t = np.array([e.t for e in log])
+    # At the first stall (2 s) β jumps by the 10° step on top of the governor's slow trim.
+    before, after = beta[t < cfg.stall_time_s].max(), beta[t >= cfg.stall_time_s + 0.05][0]
+    assert after - before >= cfg.stall_lead_step_deg - 1e-9
+    assert beta.max() == pytest.approx(cfg.max_lead_angle_deg)
+    states = [e.step.state for e in log]
+    assert "stalled" in states
+    offsets = np.degrees([e.step.sweep_offset_rad for e in log])
+    assert set(np.round(offsets[offsets != 0.0])) == {15.0, -15.0}
+    # The swept heading really turns the lead direction.
+    swept = [e for e in log if e.step.sweep_offset_rad != 0.0]
+    h = swept[0].step.heading
+    assert math.degrees(math.atan2(abs(h[1]), h[0])) == pytest.approx(15.0, abs=1e-6)
+    # The block never releases (the capsule stays at x = 0 inside it): still sweeping at the end.
+    assert states[-1] == "sweep"
+
+
+def test_sweep_ends_when_the_capsule_moves_again() -> None:
+    ap = AutomaticPropulsion(X)
+    p = np.array([0.0, 0.0, 0.08])
+    t = 0.0
+    while ap.state != "sweep":
+        ap.step(t, p, None, X, np.zeros(3))
+        t += 1.0 / RATE_HZ
+        assert t < 30.0
+    moving = ap.step(t, p, None, X, 2e-3 * X)
+    assert moving.state == "propel"
+    assert moving.sweep_offset_rad == 0.0
+    assert moving.lead_angle_rad == pytest.approx(math.radians(45.0))
+
+
+def test_backward_leads_the_other_way() -> None:
+    ap = AutomaticPropulsion(X, direction=-1)
+    log = _run(ap, 8.0)
+    assert all(entry.lead < 0.0 for entry in log)
+    assert log[-1].p[0] < -0.02
+    ap.set_direction(1)
+    forward = ap.step(8.0, log[-1].p, None, -X, np.zeros(3))
+    assert float((forward.command.center_m - log[-1].p) @ X) > 0.0
+
+
+def test_heading_follows_the_motion_when_the_capsule_moves() -> None:
+    cfg = PropulsionSettings()
+    ap = AutomaticPropulsion(X, settings=cfg)
+    p = np.array([0.0, 0.0, 0.08])
+    bend = np.array([math.cos(0.4), math.sin(0.4), 0.0])
+    # Fast enough along the heading (v_h ≥ v_ref): the actuator heading is the motion's.
+    fast = ap.step(0.0, p, None, X, (1e-3 * cfg.v_ref_mm_s / math.cos(0.4)) * bend)
+    np.testing.assert_allclose(fast.heading, bend, atol=1e-12)
+    # Half that: halfway blend of the axis and the motion direction.
+    half = ap.step(0.04, p, None, X, (0.5e-3 * cfg.v_ref_mm_s / math.cos(0.4)) * bend)
+    expected = 0.5 * X + 0.5 * bend
+    np.testing.assert_allclose(half.heading, expected / np.linalg.norm(expected), atol=1e-12)
+    # Stopped: the axis alone.
+    still = ap.step(0.08, p, None, X, np.zeros(3))
+    np.testing.assert_allclose(still.heading, X, atol=1e-12)
+
+
+def test_bad_input_is_rejected() -> None:
+    with pytest.raises(ValueError, match="direction"):
+        AutomaticPropulsion(X, direction=0)
+    with pytest.raises(ValueError, match="initial_direction"):
+        AutomaticPropulsion(np.zeros(3))
+    ap = AutomaticPropulsion(X)
+    ap.step(1.0, np.zeros(3), None, None, None)
+    with pytest.raises(ValueError, match="t_s"):
+        ap.step(0.5, np.zeros(3), None, None, None)

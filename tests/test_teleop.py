@@ -1,0 +1,224 @@
+"""Jog commands: validation, direction mapping, the dead-man timeout and replacement."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+
+from algorithms.actuation import field_rotation_axis
+from algorithms.teleop import (
+    MAX_JOG_DURATION_S,
+    MAX_JOG_SPEED_M_S,
+    JogCommand,
+    JogMapper,
+    TeleopSettings,
+    TeleopTarget,
+)
+
+D = 0.15
+CAPSULE = np.array([0.02, -0.01, 0.10])
+HEADING = np.array([math.cos(0.5), math.sin(0.5), 0.0])
+ABOVE = CAPSULE + np.array([0.0, 0.0, D])
+
+
+def _run(mapper: JogMapper, t_end: float, dt: float = 0.01, t0: float = 0.0) -> TeleopTarget:
+    """Updates with a capsule that stays put and an arm that tracks the target exactly."""
+    actuator = ABOVE.copy()
+    target = None
+    for t in np.arange(t0, t_end + 1e-9, dt):
+        target = mapper.update(float(t), CAPSULE, HEADING, actuator)
+        assert target is not None
+        actuator = target.actuator_center
+    assert target is not None
+    return target
+
+
+def _lead_offset(target: TeleopTarget) -> np.ndarray:
+    return target.lead_point - CAPSULE
+
+
+@pytest.mark.parametrize(
+    ("field", "kwargs", "match"),
+    [
+        ("speed", {"speed_m_s": 0.0}, "speed_m_s"),
+        ("speed", {"speed_m_s": MAX_JOG_SPEED_M_S * 1.01}, "speed_m_s"),
+        ("duration", {"duration_s": -0.1}, "duration_s"),
+        ("duration", {"duration_s": MAX_JOG_DURATION_S + 0.01}, "duration_s"),
+        ("direction", {"direction": "sideways"}, "direction"),
+        ("direction", {"direction": np.array([1.0, 1.0, 0.0])}, "unit"),
+        ("direction", {"direction": np.array([1.0, 0.0])}, "direction"),
+    ],
+)
+def test_command_validation_names_the_field(field: str, kwargs: dict[str, Any], match: str) -> None:
+    args: dict[str, Any] = {
+        "direction": "forward",
+        "speed_m_s": 0.002,
+        "duration_s": 0.3,
+        "issued_t_s": 0.0,
+    }
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        JogCommand(**args)
+
+
+def test_limits_are_inclusive_and_a_stricter_mapper_rejects_more() -> None:
+    JogCommand("up", MAX_JOG_SPEED_M_S, MAX_JOG_DURATION_S, 0.0)  # the limits themselves pass
+    mapper = JogMapper(TeleopSettings(max_speed_m_s=0.001))
+    with pytest.raises(ValueError, match="speed_m_s"):
+        mapper.submit(JogCommand("forward", 0.002, 0.3, 0.0))
+
+
+def test_no_command_no_target() -> None:
+    assert JogMapper().update(0.0, CAPSULE, HEADING, ABOVE) is None
+
+
+@pytest.mark.parametrize(
+    ("name", "expected"),
+    [
+        ("forward", HEADING),
+        ("backward", -HEADING),
+        ("left", np.array([-HEADING[1], HEADING[0], 0.0])),  # ẑ × ĥ
+        ("right", np.array([HEADING[1], -HEADING[0], 0.0])),
+    ],
+)
+def test_horizontal_jogs_move_the_lead_point_at_the_jog_speed(
+    name: str, expected: np.ndarray
+) -> None:
+    speed, duration = 0.004, 0.5
+    mapper = JogMapper()
+    mapper.submit(JogCommand(name, speed, duration, 0.0))
+    target = _run(mapper, 0.3)
+    # 0.3 s into the jog the lead point has moved 0.3 s × speed along the expected direction.
+    np.testing.assert_allclose(_lead_offset(target), 0.3 * speed * expected, atol=1e-12)
+    # The actuator leans that way by β = atan(offset / d), at distance d (ref §3.2).
+    r = target.actuator_center - CAPSULE
+    assert np.linalg.norm(r) == pytest.approx(D)
+    beta = math.atan2(0.3 * speed, D)
+    np.testing.assert_allclose(
+        r, D * (math.sin(beta) * expected + math.cos(beta) * np.array([0, 0, 1])), atol=1e-12
+    )
+    # The spin axis rolls the capsule about its heading.
+    r_hat = -r / np.linalg.norm(r)
+    assert field_rotation_axis(r_hat, target.spin_axis) @ HEADING == pytest.approx(1.0)
+    assert target.moving and target.rotate and not target.deadman_expired
+
+
+def test_up_and_down_change_the_distance_within_limits() -> None:
+    settings = TeleopSettings()
+    mapper = JogMapper(settings)
+    mapper.submit(JogCommand("up", 0.005, 0.4, 0.0))
+    target = _run(mapper, 0.2)
+    assert target.distance_m == pytest.approx(D + 0.2 * 0.005)
+    np.testing.assert_allclose(
+        target.actuator_center, CAPSULE + np.array([0.0, 0.0, target.distance_m]), atol=1e-12
+    )
+    # Held down far longer than the range allows: the distance stops at the lower limit.
+    t = 0.2
+    actuator = target.actuator_center
+    held: TeleopTarget | None = target
+    for _ in range(30):
+        mapper.submit(JogCommand("down", 0.005, 0.5, t))
+        for _ in range(10):
+            t += 0.05
+            held = mapper.update(t, CAPSULE, HEADING, actuator)
+            assert held is not None
+            actuator = held.actuator_center
+    assert held is not None
+    assert held.distance_m == pytest.approx(settings.min_distance_m)
+
+
+def test_vector_direction_splits_into_lead_and_height() -> None:
+    v = np.array([0.6, 0.0, 0.8])
+    mapper = JogMapper()
+    mapper.submit(JogCommand(v, 0.005, 0.5, 0.0))
+    target = _run(mapper, 0.4)
+    np.testing.assert_allclose(_lead_offset(target), [0.4 * 0.005 * 0.6, 0.0, 0.0], atol=1e-12)
+    assert target.distance_m == pytest.approx(D + 0.4 * 0.005 * 0.8)
+
+
+def test_deadman_stops_an_unrenewed_command_within_its_duration() -> None:
+    speed, duration = 0.005, 0.5
+    mapper = JogMapper()
+    mapper.submit(JogCommand("forward", speed, duration, 0.0))
+    at_expiry = _run(mapper, 0.7, dt=0.03)
+    # Motion is integrated exactly up to the command's end: speed × duration, no more.
+    assert np.linalg.norm(_lead_offset(at_expiry)) == pytest.approx(speed * duration)
+    assert at_expiry.deadman_expired and not at_expiry.moving and not at_expiry.rotate
+    assert mapper.deadman_expired
+    # Later updates hold the target even though the capsule moves on.
+    later = mapper.update(5.0, CAPSULE + 0.01 * HEADING, HEADING, at_expiry.actuator_center)
+    assert later is not None
+    np.testing.assert_array_equal(later.actuator_center, at_expiry.actuator_center)
+    assert later.deadman_expired
+
+
+def test_rotation_may_continue_while_holding() -> None:
+    mapper = JogMapper(TeleopSettings(rotate_while_holding=True))
+    mapper.submit(JogCommand("forward", 0.002, 0.1, 0.0))
+    target = _run(mapper, 0.3)
+    assert target.deadman_expired and target.rotate
+
+
+def test_renewal_keeps_it_moving_and_a_newer_command_replaces_the_old() -> None:
+    speed = 0.002
+    mapper = JogMapper()
+    actuator = ABOVE.copy()
+    # A hold-to-move client resends every 0.1 s for 2 s: the motion lasts 2 s, not 0.5 s,
+    # and does not pile up (each resend replaces the previous command).
+    target = None
+    for k in range(201):
+        t = 0.01 * k
+        if k % 10 == 0 and t < 2.0 - 1e-9:
+            assert mapper.submit(JogCommand("forward", speed, 0.5, t))
+        target = mapper.update(t, CAPSULE, HEADING, actuator)
+        assert target is not None and target.moving
+        actuator = target.actuator_center
+    assert target is not None
+    np.testing.assert_allclose(_lead_offset(target), 2.0 * speed * HEADING, atol=1e-12)
+    # A different command replaces it at once: backward from t = 2.0.
+    mapper.submit(JogCommand("backward", speed, 0.2, 2.0))
+    target = _run(mapper, 2.5, t0=2.01)
+    np.testing.assert_allclose(_lead_offset(target), (2.0 - 0.2) * speed * HEADING, atol=1e-12)
+    assert target.deadman_expired
+    # A command older than the one in force is stale and ignored.
+    assert not mapper.submit(JogCommand("left", speed, 0.5, 1.0))
+
+
+def test_a_stuck_capsule_caps_the_lean() -> None:
+    settings = TeleopSettings(max_lead_angle_deg=30.0)
+    mapper = JogMapper(settings)
+    actuator = ABOVE.copy()
+    target = None
+    for k in range(100):  # 50 s at 5 mm/s would be 25 cm; the capsule never moves
+        t = 0.5 * k
+        mapper.submit(JogCommand("forward", 0.005, 0.5, t))
+        target = mapper.update(t + 0.5, CAPSULE, HEADING, actuator)
+        assert target is not None
+        actuator = target.actuator_center
+    assert target is not None
+    r = target.actuator_center - CAPSULE
+    assert math.degrees(math.acos(r[2] / np.linalg.norm(r))) == pytest.approx(30.0)
+
+
+def test_time_must_not_go_backward() -> None:
+    mapper = JogMapper()
+    mapper.update(1.0, CAPSULE, HEADING, ABOVE)
+    with pytest.raises(ValueError, match="backward"):
+        mapper.update(0.5, CAPSULE, HEADING, ABOVE)
+
+
+def test_a_jog_from_rest_starts_where_the_actuator_is() -> None:
+    # An actuator leaning 10° back (e.g. left there by another controller): no jump.
+    beta = np.radians(-10.0)
+    actuator = CAPSULE + D * (np.sin(beta) * HEADING + np.cos(beta) * np.array([0.0, 0.0, 1.0]))
+    mapper = JogMapper()
+    mapper.submit(JogCommand("forward", 0.005, 0.5, 0.0))
+    first = mapper.update(0.0, CAPSULE, HEADING, actuator)
+    assert first is not None
+    np.testing.assert_allclose(first.actuator_center, actuator, atol=1e-12)
+    step = mapper.update(0.01, CAPSULE, HEADING, first.actuator_center)
+    assert step is not None
+    assert np.linalg.norm(step.actuator_center - actuator) < 0.005 * 0.01 * 1.01
