@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from algorithms.localization import ArrayModel, Status, Tracker
+from algorithms.localization import Status, Tracker
+from server.station_model import array_model_for
 from simulators.environments import load_scenario
 from simulators.oracle import OracleController
 from simulators.world import Actuation, World
@@ -29,20 +30,8 @@ def _interpolate(t: np.ndarray, times: np.ndarray, values: np.ndarray) -> np.nda
 
 def test_the_tracker_follows_the_simulated_capsule() -> None:
     world = World(load_scenario("pvc-straight"), Actuation.RRMA, seed=0)
-    sensors = world.sensors
-    n = sensors.n_sensors
-    # Background capture: the station with no magnets, averaged over 20 sweeps.
-    background = np.mean(
-        [sensors.measure(0.0, np.zeros(n), None, None, None, None, None).B_T for _ in range(20)],
-        axis=0,
-    )
-    model = ArrayModel(
-        sensor_positions_m=sensors.layout.positions_m,
-        background_T=background,
-        noise_T=world.scenario.sensors.noise_uT * 1e-6,
-        capsule_moment_Am2=world.scenario.physics.capsule_moment_Am2,
-    )
-    tracker = Tracker(model)
+    # What calibration gives the localizer: nominal positions, a background capture.
+    tracker = Tracker(array_model_for(world))
     controller = OracleController(world, Actuation.RRMA)
 
     # What the arm and motor report, and where the capsule truly is, at every physics step.

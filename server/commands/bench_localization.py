@@ -18,10 +18,11 @@ from typing import Any
 
 import numpy as np
 
-from algorithms.localization import ArrayModel, Tracker, TrackerConfig, initialise
+from algorithms.localization import Tracker, TrackerConfig, initialise
 from algorithms.localization import tracker as tracker_module
 from algorithms.localization.report_history import ActuatorReportHistory
 from drivers.clock import perf_seconds
+from server.station_model import array_model_for
 from simulators.environments import Scenario, Tube
 from simulators.oracle import OracleController, OracleSettings
 from simulators.parameters import SensorParams, apply_overrides, physics_for_material
@@ -107,18 +108,7 @@ def _run_timed(
     scenario: Scenario, distance_m: float, seed: int, seconds: float, timer: _SolveTimer
 ) -> dict[str, list[float]]:
     world = World(scenario, Actuation.RRMA, seed=seed)
-    sensors = world.sensors
-    n = sensors.n_sensors
-    background = np.mean(
-        [sensors.measure(0.0, np.zeros(n), None, None, None, None, None).B_T for _ in range(20)],
-        axis=0,
-    )
-    model = ArrayModel(
-        sensor_positions_m=sensors.layout.positions_m,
-        background_T=background,
-        noise_T=scenario.sensors.noise_uT * 1e-6,
-        capsule_moment_Am2=scenario.physics.capsule_moment_Am2,
-    )
+    model = array_model_for(world)
     trackers = {
         "subarray": Tracker(model),
         "full": Tracker(model, TrackerConfig(use_subarray=False)),
