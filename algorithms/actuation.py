@@ -100,3 +100,12 @@ def lead_placement(
     h_perp = _unit(h_perp)
     offset = distance_m * (np.sin(lead_angle_rad) * h_perp + np.cos(lead_angle_rad) * u)
     return np.asarray(capsule_position, dtype=float) + offset
+
+
+def nearest_turn(angle_rad: float, reference_rad: float) -> float:
+    """``angle_rad`` shifted by whole turns to lie within half a turn of ``reference_rad``.
+
+    A multi-turn motor given an absolute angle would otherwise unwind whole turns to reach the
+    same magnet orientation.
+    """
+    return angle_rad + 2.0 * np.pi * round((reference_rad - angle_rad) / (2.0 * np.pi))

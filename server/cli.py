@@ -6,7 +6,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from server.commands import bench, calibrate, hwcheck, localize, simulate
+from server.commands import bench, calibrate, evaluate, hwcheck, localize, simulate
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -20,6 +20,7 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate.register(commands)
     hwcheck.register(commands)
     localize.register(commands)
+    evaluate.register(commands)
     return parser
 
 

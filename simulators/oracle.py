@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from algorithms.actuation import actuator_spin_axis
+from algorithms.actuation import actuator_spin_axis, nearest_turn
 from simulators.world import Actuation, World
 
 
@@ -99,7 +99,7 @@ class OracleController:
         if field_dir @ capsule.moment_dir < 0.0:
             toward = -toward
         psi0 = world.kinematics.motor_angle_for(flange_rotation, toward)
-        psi0 = _nearest_turn(psi0, world.motor.angle_rad)
+        psi0 = nearest_turn(psi0, world.motor.angle_rad)
         max_speed = math.radians(world.motor_params.max_speed_dps)
         if self.actuation is Actuation.DMA:
             world.motor.command_position(psi0, max_speed)
@@ -109,11 +109,6 @@ class OracleController:
             world.motor.command_position(target, max_speed)
         else:
             world.motor.command_speed(2.0 * math.pi * cfg.crma_frequency_hz)
-
-
-def _nearest_turn(angle: float, reference: float) -> float:
-    """``angle`` shifted by whole turns to lie within half a turn of ``reference``."""
-    return angle + 2.0 * math.pi * round((reference - angle) / (2.0 * math.pi))
 
 
 @dataclass(frozen=True)

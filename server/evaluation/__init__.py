@@ -1,0 +1,1 @@
+"""The evaluation harness: the paper's experiments run closed loop in the simulated world."""
