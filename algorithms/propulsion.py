@@ -67,6 +67,10 @@ class PropulsionSettings:
     """[A] ref §6: β rises by this much at each stall."""
     sweep_deg: float = 15.0
     """[A] ref §6: the heading sweep offset, alternating +/−."""
+    max_actuator_speed_mm_s: float = 10.0
+    """[A] ref §6: "cap the arm speed". The actuator centre moves toward its placement no
+    faster than this, so a capsule freed by rolling cannot be thrown down the lumen by a lean
+    taken all at once. It starts straight above the capsule, where the station parks it."""
     strategy: ActuationStrategy = field(default_factory=ActuationStrategy)
     """The actuation method (RRMA, ±90° at 1 Hz by default [A], ref §4)."""
 
@@ -93,6 +97,15 @@ class PropulsionStep:
     speed_along_m_s: float
     """v_h, m/s."""
     sweep_offset_rad: float
+
+
+def _limit_step(previous: FloatArray, desired: FloatArray, max_step_m: float) -> FloatArray:
+    """``desired``, or the point ``max_step_m`` from ``previous`` toward it."""
+    step = desired - previous
+    length = float(np.linalg.norm(step))
+    if length <= max_step_m:
+        return desired
+    return previous + step * (max_step_m / length)
 
 
 def _rotate_about_up(v: FloatArray, angle: float) -> FloatArray:
@@ -139,6 +152,7 @@ class AutomaticPropulsion:
         self._forward = axis
         cfg = self.settings
         self._beta = math.radians(cfg.lead_angle_deg)
+        self._center: FloatArray | None = None
         self._beta_min = math.radians(cfg.min_lead_angle_deg)
         self._beta_max = math.radians(cfg.max_lead_angle_deg)
         self._state: PropulsionState = "propel"
@@ -164,6 +178,14 @@ class AutomaticPropulsion:
             self._slow_since = None
             self._sweep_index = 0
             self._state = "propel"
+
+    def _rate_limited(self, desired: FloatArray, p_c: FloatArray, dt: float) -> FloatArray:
+        """The actuator centre moved toward ``desired`` at most at the arm speed cap."""
+        if self._center is None:
+            self._center = p_c + self.settings.distance_m * _UP
+        max_step = 1e-3 * self.settings.max_actuator_speed_mm_s * dt
+        self._center = _limit_step(self._center, desired, max_step)
+        return self._center
 
     def step(
         self,
@@ -251,7 +273,7 @@ class AutomaticPropulsion:
         # 4. command
         if abs(float(h_a @ _UP)) > 0.999:
             h_a = travel  # a vertical velocity says nothing about where to lean
-        center = lead_placement(p_c, h_a, cfg.distance_m, self._beta)
+        center = self._rate_limited(lead_placement(p_c, h_a, cfg.distance_m, self._beta), p_c, dt)
         # Roll about the capsule's axis, oriented along the travel (sets the CRMA screw sense).
         command = cfg.strategy.command(
             t_s, p_c, travel, moment_dir, center, moment_sign_hint=self._moment_sign

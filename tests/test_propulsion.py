@@ -55,11 +55,17 @@ def _run(
 
 def test_free_capsule_is_led_forward_at_the_set_lead() -> None:
     ap = AutomaticPropulsion(X)
-    log = _run(ap, 10.0)
-    assert all(entry.lead > 0.0 for entry in log)
-    assert log[-1].p[0] > 0.025  # ~3 mm/s for 10 s
+    log = _run(ap, 15.0)
+    # Parked straight above at the start, then ahead on every step.
+    assert log[0].lead == pytest.approx(0.0, abs=1e-12)
+    assert all(entry.lead > 0.0 for entry in log[1:])
     cfg = ap.settings
-    assert ap.lead_angle_rad == pytest.approx(math.radians(cfg.lead_angle_deg))
+    # The lean is reached at the arm speed cap, then held (the governor trimmed it up a little
+    # while the capsule was slow at the start): the lead is d·sin β, ~3 mm/s of travel.
+    beta = ap.lead_angle_rad
+    assert math.radians(cfg.lead_angle_deg) <= beta < math.radians(cfg.max_lead_angle_deg)
+    assert log[-1].lead == pytest.approx(cfg.distance_m * math.sin(beta), abs=1e-3)
+    assert log[-1].p[0] > 0.025
     last = log[-1].step
     assert last.state == "propel"
     # The field at the capsule rolls it about its own axis.
@@ -110,11 +116,13 @@ def test_sweep_ends_when_the_capsule_moves_again() -> None:
 
 def test_backward_leads_the_other_way() -> None:
     ap = AutomaticPropulsion(X, direction=-1)
-    log = _run(ap, 8.0)
-    assert all(entry.lead < 0.0 for entry in log)
+    log = _run(ap, 15.0)
+    assert all(entry.lead < 0.0 for entry in log[1:])
     assert log[-1].p[0] < -0.02
     ap.set_direction(1)
-    forward = ap.step(8.0, log[-1].p, None, -X, np.zeros(3))
+    # The actuator crosses over at the arm speed cap: ahead again within 20 s.
+    for k in range(int(20 * RATE_HZ)):
+        forward = ap.step(15.0 + (k + 1) / RATE_HZ, log[-1].p, None, -X, np.zeros(3))
     assert float((forward.command.center_m - log[-1].p) @ X) > 0.0
 
 
@@ -144,3 +152,14 @@ def test_bad_input_is_rejected() -> None:
     ap.step(1.0, np.zeros(3), None, None, None)
     with pytest.raises(ValueError, match="t_s"):
         ap.step(0.5, np.zeros(3), None, None, None)
+
+
+def test_the_actuator_never_moves_faster_than_the_arm_speed_cap() -> None:
+    """Ref §6: cap the arm speed. A lean asked for all at once is approached at the cap."""
+    ap = AutomaticPropulsion(X)
+    log = _run(ap, 4.0)
+    centers = np.array([e.step.command.center_m for e in log])
+    speeds = np.linalg.norm(np.diff(centers, axis=0), axis=1) * RATE_HZ
+    assert speeds.max() <= 1e-3 * ap.settings.max_actuator_speed_mm_s * (1 + 1e-9)
+    # It did have to hold back: the full lean is 75 mm ahead, more than 4 s at the cap.
+    assert speeds.max() == pytest.approx(1e-3 * ap.settings.max_actuator_speed_mm_s, rel=1e-6)
