@@ -121,3 +121,12 @@ def test_bench_drivers_reports_round_trips_and_the_modelled_sweep() -> None:
     # The bus-timing model is deterministic: 10 parallel buses of 8 sensors fit a 100 Hz
     # frame, one bus of 80 does not.
     assert sweep["sweep_ms_max"] < sweep["frame_budget_ms"] < sweep["single_bus_sweep_ms_model"]
+
+
+def test_bench_mpc_reports_its_solve_times(tmp_path: Path) -> None:
+    from server.commands.bench_mpc import bench_mpc
+
+    figures = bench_mpc(n_solves=20)
+    assert figures["scenarios"] >= 3 and figures["horizon"] >= 10
+    assert figures["failures"] == 0
+    assert {"solve_ms_median", "solve_ms_p99", "solver"} <= figures.keys()

@@ -20,7 +20,7 @@ from simulators.world import Actuation, World
 def register(commands: Any) -> None:
     parser = commands.add_parser("bench", help="measure speed and accuracy figures")
     parser.add_argument(
-        "target", choices=["sim", "localization", "drivers"], help="what to measure"
+        "target", choices=["sim", "localization", "mpc", "drivers"], help="what to measure"
     )
     parser.add_argument("--json", type=Path, default=None, metavar="OUT.json")
     parser.add_argument("--scenario", default="tube-no4", help="for sim: the scenario to run")
@@ -114,6 +114,10 @@ def run(args: argparse.Namespace) -> int:
         from server.commands.bench_drivers import bench_drivers
 
         return _report(bench_drivers(), args.json)
+    if args.target == "mpc":
+        from server.commands.bench_mpc import bench_mpc
+
+        return _report(bench_mpc(), args.json)
     if args.target == "localization":
         from server.commands.bench_localization import bench_localization
 
