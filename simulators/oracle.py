@@ -147,6 +147,31 @@ STALL_WINDOW_S = 60.0
 STALL_PROGRESS_M = 0.002
 
 
+class InsertionReferee:
+    """Decides when an insertion is over: the far end reached, or a stall.
+
+    Shared by the oracle run and the closed-loop evaluation, so both end a run by one rule.
+    It reads the true arc length: it scores, it never controls.
+    """
+
+    def __init__(self, length_m: float, s_start_m: float, t_start_s: float) -> None:
+        self.length_m = length_m
+        self.reached = False
+        self.stalled = False
+        self._best_s = s_start_m
+        self._best_t = t_start_s
+
+    def over(self, s_m: float, t_s: float) -> bool:
+        """Record the capsule at ``s_m`` at ``t_s``; whether the run has ended."""
+        if s_m >= self.length_m - END_TOLERANCE_M:
+            self.reached = True
+        elif s_m > self._best_s + STALL_PROGRESS_M:
+            self._best_s, self._best_t = s_m, t_s
+        elif t_s - self._best_t > STALL_WINDOW_S:
+            self.stalled = True
+        return self.reached or self.stalled
+
+
 def time_limit_for(length_m: float) -> float:
     """Time allowed for an insertion: a minute plus the length at 0.5 mm/s [A]."""
     return 60.0 + length_m / 0.5e-3
@@ -183,8 +208,7 @@ def run_oracle(
     limit = time_limit_s if time_limit_s is not None else time_limit_for(tube.length_m)
     s_start = world.capsule.s_m
     trace_t, trace_s, trace_p, trace_a = [], [], [], []
-    best_s, best_t = s_start, world.t_s
-    stalled = reached = False
+    referee = InsertionReferee(tube.length_m, s_start, world.t_s)
     t_next = world.t_s
     trace_every = max(1, round(0.1 / controller.period_s))
     tick = 0
@@ -201,20 +225,14 @@ def run_oracle(
         tick += 1
         if on_tick is not None:
             on_tick(world)
-        if s >= tube.length_m - END_TOLERANCE_M:
-            reached = True
-            break
-        if s > best_s + STALL_PROGRESS_M:
-            best_s, best_t = s, world.t_s
-        elif world.t_s - best_t > STALL_WINDOW_S:
-            stalled = True
+        if referee.over(s, world.t_s):
             break
     return OracleRun(
         scenario=world.scenario.name,
         actuation=actuation.value,
         seed=world.seed,
-        reached_end=reached,
-        stalled=stalled,
+        reached_end=referee.reached,
+        stalled=referee.stalled,
         time_s=world.t_s,
         distance_m=world.capsule.s_m - s_start,
         length_m=tube.length_m,

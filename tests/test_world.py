@@ -119,3 +119,14 @@ def test_the_same_seed_gives_the_same_run_and_another_seed_a_different_station()
 
     np.testing.assert_array_equal(frame_at(4), frame_at(4))
     assert not np.array_equal(frame_at(4), frame_at(5))
+
+
+def test_the_referee_ends_a_run_at_the_far_end_or_after_a_stall() -> None:
+    from simulators.oracle import STALL_WINDOW_S, InsertionReferee
+
+    referee = InsertionReferee(0.18, 0.0, 0.0)
+    assert not referee.over(0.05, 10.0)
+    assert not referee.over(0.0505, 10.0 + STALL_WINDOW_S)  # within the progress step
+    assert referee.over(0.0505, 10.1 + STALL_WINDOW_S) and referee.stalled
+    finisher = InsertionReferee(0.18, 0.0, 0.0)
+    assert finisher.over(0.179, 20.0) and finisher.reached and not finisher.stalled

@@ -26,7 +26,7 @@ from algorithms.localization.report_history import ActuatorReportHistory
 from algorithms.propulsion import AutomaticPropulsion, PropulsionSettings
 from server.station_model import array_model_for
 from simulators.environments import Scenario
-from simulators.oracle import END_TOLERANCE_M, STALL_PROGRESS_M, STALL_WINDOW_S, time_limit_for
+from simulators.oracle import InsertionReferee, time_limit_for
 from simulators.world import Actuation, World
 
 CONTROL_RATE_HZ = 20.0
@@ -150,8 +150,7 @@ def run_insertion(
     square_error = 0.0
     scored = 0
     s_start = world.capsule.s_m
-    best_s, best_t = s_start, world.t_s
-    reached = stalled = False
+    referee = InsertionReferee(tube.length_m, s_start, world.t_s)
     while world.t_s < limit:
         if world.t_s >= t_control - 1e-9:
             t_control += period
@@ -176,21 +175,14 @@ def run_insertion(
                 scored += 1
             else:
                 lost += 1
-        s = world.capsule.s_m
-        if s >= tube.length_m - END_TOLERANCE_M:
-            reached = True
-            break
-        if s > best_s + STALL_PROGRESS_M:
-            best_s, best_t = s, world.t_s
-        elif world.t_s - best_t > STALL_WINDOW_S:
-            stalled = True
+        if referee.over(world.capsule.s_m, world.t_s):
             break
     return InsertionResult(
         scenario=scenario.name,
         actuation=method.value,
         seed=seed,
-        reached_end=reached,
-        stalled=stalled,
+        reached_end=referee.reached,
+        stalled=referee.stalled,
         time_s=world.t_s,
         distance_m=world.capsule.s_m - s_start,
         length_m=tube.length_m,
