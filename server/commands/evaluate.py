@@ -11,11 +11,11 @@ import argparse
 import concurrent.futures
 import json
 import math
-import statistics
 from pathlib import Path
 from typing import Any
 
 from server.commands.progress import ProgressBar
+from server.commands.runs import group_runs, mean_or_none, success_and_speeds
 from server.evaluation.closed_loop import InsertionResult, run_insertion
 from simulators.environments import load_scenario
 from simulators.world import Actuation
@@ -103,13 +103,9 @@ def run_record(result: InsertionResult) -> dict[str, Any]:
 def summarise(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Summary rows of the ``capnav.evaluate/1`` schema: success rate and the mean speed of
     the successful runs (null when none succeeded), per environment and method."""
-    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
-    for r in runs:
-        groups.setdefault((r["environment"], r["actuation"]), []).append(r)
     rows = []
-    for (environment, actuation), group in groups.items():
-        done = [r for r in group if r["reached_end"]]
-        speeds = [r["speed_mm_s"] for r in done]
+    for (environment, actuation), group in group_runs(runs, "environment", "actuation").items():
+        success_rate, speeds = success_and_speeds(group)
         rows.append(
             {
                 "environment": environment,
@@ -117,8 +113,8 @@ def summarise(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "actuation": actuation,
                 "insertion": {
                     "trials": len(group),
-                    "success_rate": round(len(done) / len(group), 3),
-                    "speed_mm_s": round(statistics.fmean(speeds), 2) if speeds else None,
+                    "success_rate": success_rate,
+                    "speed_mm_s": mean_or_none(speeds),
                 },
             }
         )

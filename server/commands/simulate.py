@@ -13,6 +13,7 @@ from typing import Any
 
 from server.commands.liveview import LiveView
 from server.commands.progress import ProgressBar
+from server.commands.runs import group_runs, mean_or_none, success_and_speeds
 from simulators.clock import SimClock
 from simulators.environments import builtin_scenarios, load_scenario
 from simulators.oracle import OracleRun, run_oracle, time_limit_for
@@ -184,21 +185,17 @@ def _run_matrix(args: argparse.Namespace, names: list[str], actuations: list[Act
 
 def aggregate(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Success rate and speed of the successful runs, per scenario and method."""
-    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
-    for r in results:
-        groups.setdefault((r["scenario"], r["actuation"]), []).append(r)
     rows = []
-    for (scenario, actuation), runs in groups.items():
-        done = [r for r in runs if r["reached_end"]]
-        speeds = [r["speed_mm_s"] for r in done]
+    for (scenario, actuation), runs in group_runs(results, "scenario", "actuation").items():
+        success_rate, speeds = success_and_speeds(runs)
         rows.append(
             {
                 "scenario": scenario,
                 "length_mm": runs[0]["length_mm"],
                 "actuation": actuation,
                 "trials": len(runs),
-                "success_rate": round(len(done) / len(runs), 3),
-                "speed_mm_s_mean": round(statistics.fmean(speeds), 2) if speeds else None,
+                "success_rate": success_rate,
+                "speed_mm_s_mean": mean_or_none(speeds),
                 "speed_mm_s_std": round(statistics.stdev(speeds), 2) if len(speeds) > 1 else None,
                 "max_twist_deg_mean": round(statistics.fmean(r["max_twist_deg"] for r in runs), 0),
                 "reached_mm_mean": round(statistics.fmean(r["distance_mm"] for r in runs), 1),
