@@ -372,6 +372,68 @@ class ActuationStrategy:
         )
 
 
+def reversed_shaft(command: ActuatorCommand) -> ActuatorCommand:
+    """The same actuation with the shaft direction reversed.
+
+    A shaft and its reverse are the same line: turning by ψ about −ω̂ is turning by −ψ about
+    ω̂, so the moment at every instant is unchanged when the swing (and a speed) changes sign.
+    An arm holding the shaft one way round should not be asked to turn it over (the magnet,
+    9 cm out on the shaft, would swing 18 cm through space).
+    """
+    return replace(
+        command,
+        spin_axis=-command.spin_axis,
+        motor_target=-command.motor_target,
+        swing_rad=-command.swing_rad,
+    )
+
+
+def limit_shaft_turn(
+    command: ActuatorCommand, previous_axis: FloatArray | None, max_angle_rad: float
+) -> ActuatorCommand:
+    """The command with its shaft turned at most ``max_angle_rad`` from ``previous_axis``.
+
+    Why: the shaft is the arm's tool axis and the magnet sits on it, ~9 cm from the flange.
+    Near "straight above" the ideal shaft swings fast with the lean (−x̂ at 0°, nearly
+    vertical at 30°, ref §3.2), and an arm that turns its tool slower than it moves it swings
+    the magnet through space by the offset times the lag, dragging the capsule (measured: a
+    100° turn at the start of an insertion threw the capsule 100 mm in half a second). The
+    turned shaft is the great-circle step toward the wanted one; the moment's swing frame is
+    rebuilt about it (:func:`swing_frame`), keeping the command's swing angle and sign.
+
+    Parameters
+    ----------
+    command : ActuatorCommand
+    previous_axis : ndarray, shape (3,), or None
+        The shaft last commanded; None: no limit.
+    max_angle_rad : float
+        Largest turn allowed now, rad (rate × step).
+    """
+    if previous_axis is None:
+        return command
+    prev = _unit3(previous_axis, "previous_axis")
+    if float(prev @ command.spin_axis) < 0.0:
+        command = reversed_shaft(command)
+    want = command.spin_axis
+    angle = math.acos(float(np.clip(prev @ want, -1.0, 1.0)))
+    if angle <= max_angle_rad:
+        return command
+    ortho = want - (want @ prev) * prev
+    n = float(np.linalg.norm(ortho))
+    axis = math.cos(max_angle_rad) * prev + math.sin(max_angle_rad) * ortho / n
+    # The centre direction is ±(the part of r̂ ⟂ the shaft); its part ⟂ the new shaft is
+    # the new centre with the same sign, and e2 = ω̂ × e1 carries the sign along.
+    centre = command.moment_center_dir
+    e1, e2 = swing_frame(centre, axis)
+    swing = command.swing_rad
+    return replace(
+        command,
+        spin_axis=axis,
+        moment_center_dir=e1,
+        moment_dir=math.cos(swing) * e1 + math.sin(swing) * e2,
+    )
+
+
 # --- placement for a wanted force --------------------------------------------------------
 
 
@@ -438,6 +500,10 @@ def place_actuator_for_force(
     moment_sign_hint: int | None = None,
     samples: int = 36,
     tolerance_N: float = 1e-4,
+    vertical_free: bool = False,
+    preferred_distance_m: float = 0.15,
+    distance_weight: float = 0.1,
+    max_evaluations: int = 200,
 ) -> PlacementSolution:
     """Actuator placement whose mean force over the strategy's cycle best matches a force.
 
@@ -468,6 +534,18 @@ def place_actuator_for_force(
         Samples per cycle in the force average.
     tolerance_N : float
         Residual under which the force counts as reached.
+    vertical_free : bool
+        Match only the horizontal part of the force (world x, y), for a capsule that rests on
+        the lumen wall: the wall carries whatever vertical pull the placement makes (the
+        pull's lift only unloads the contact). Two equations then leave one unknown free, so a
+        weak prior ``distance_weight·(d − preferred_distance_m)/preferred_distance_m`` (in
+        units of the relative force error) picks the placement nearest the preferred distance:
+        the lean makes small forces, and the distance changes only once the lean is at its
+        limit. ``residual_N`` is then the horizontal mismatch.
+    preferred_distance_m, distance_weight : float
+        The prior of ``vertical_free`` (unused otherwise).
+    max_evaluations : int
+        Cap on force evaluations of the solve (a control loop caps its time with it).
 
     Returns
     -------
@@ -477,7 +555,16 @@ def place_actuator_for_force(
     p_c = _vec3(capsule_position, "capsule_position")
     axis = _unit3(capsule_axis, "capsule_axis")
     f_des = _vec3(desired_force_N, "desired_force_N")
-    f_norm = float(np.linalg.norm(f_des))
+    if vertical_free:
+        if not (math.isfinite(preferred_distance_m) and preferred_distance_m > 0.0):
+            raise ValueError(f"preferred_distance_m: expected > 0, got {preferred_distance_m!r}")
+        if not (math.isfinite(distance_weight) and distance_weight > 0.0):
+            raise ValueError(f"distance_weight: expected > 0, got {distance_weight!r}")
+        # Only the horizontal part is matched; its size scales the error (at least 1 mN, so
+        # a near-zero wish — hold still — does not blow the relative error up).
+        f_norm = max(float(np.linalg.norm(f_des[:2])), 1e-3)
+    else:
+        f_norm = float(np.linalg.norm(f_des))
     if not f_norm > 0.0:
         raise ValueError("desired_force_N: must not be zero")
     if p_c[2] + lim.max_distance_m < lim.min_height_m:
@@ -509,12 +596,24 @@ def place_actuator_for_force(
         centre_z = p_c[2] + float(x[0]) * math.cos(beta)
         lean_excess = max(0.0, beta - lim.max_lean_rad)
         low = max(0.0, lim.min_height_m - centre_z)
-        return np.concatenate([err, [penalty * lean_excess, penalty * low]])
+        limits_violation = [penalty * lean_excess, penalty * low]
+        if vertical_free:
+            prior = distance_weight * (float(x[0]) - preferred_distance_m) / preferred_distance_m
+            return np.concatenate([err[:2], [prior], limits_violation])
+        return np.concatenate([err, limits_violation])
 
     if isinstance(initial, PlacementSolution):
         x0 = np.array(initial.unknowns, dtype=float)
     elif initial is not None:
         x0 = _vec3(initial, "initial")
+    elif vertical_free:
+        # At the preferred distance the horizontal pull grows about linearly with the lean,
+        # 0.6 mN per degree at 15 cm (ref §3.2 table: 18 mN at 30°).
+        horiz = f_des[:2]
+        h_norm = float(np.linalg.norm(horiz))
+        beta0 = min(math.radians(h_norm / 0.6e-3), 0.9 * lim.max_lean_rad)
+        phi0 = math.atan2(float(horiz[1]), float(horiz[0])) if h_norm > 0.0 else 0.0
+        x0 = np.array([preferred_distance_m, beta0 * math.cos(phi0), beta0 * math.sin(phi0)])
     else:
         # The mean force points roughly at the actuator, leaning about 1.4x less than it
         # (ref §3.2 table); its size falls as 1/d⁴ from a probe at 15 cm.
@@ -539,11 +638,12 @@ def place_actuator_for_force(
         xtol=1e-10,
         ftol=1e-10,
         gtol=1e-10,
-        max_nfev=200,
+        max_nfev=max_evaluations,
     )
     x = np.asarray(sol.x, dtype=float)
     achieved = force_at(x)
-    residual = float(np.linalg.norm(achieved - f_des))
+    mismatch = achieved - f_des
+    residual = float(np.linalg.norm(mismatch[:2] if vertical_free else mismatch))
     center = _placement_center(p_c, x)
     cmd = strategy.command(t_s, p_c, axis, capsule_moment_dir, center, 0.0, moment_sign_hint)
     beta = math.hypot(float(x[1]), float(x[2]))

@@ -169,6 +169,11 @@ class AutomaticPropulsion:
     def lead_angle_rad(self) -> float:
         return self._beta
 
+    @property
+    def travel_axis(self) -> FloatArray:
+        """The unit direction of travel now: the forward axis times the direction (±1)."""
+        return float(self.direction) * self._forward
+
     def set_direction(self, direction: int) -> None:
         """Switch between forward (+1) and backward (−1); the stall history restarts."""
         if direction not in (1, -1):

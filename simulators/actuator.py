@@ -246,6 +246,13 @@ class ActuatorKinematics:
 
     # --- inverse (nominal geometry) -----------------------------------------------------------
 
+    def shaft_world(self, rotation_base: ArrayLike) -> FloatArray:
+        """The shaft (flange z axis) of a flange rotation, as a world direction (unit)."""
+        r = np.asarray(rotation_base, dtype=float)
+        zx, zy, zz = float(r[0, 2]), float(r[1, 2]), float(r[2, 2])
+        cb, sb = self._cos_yaw, self._sin_yaw
+        return np.array([cb * zx - sb * zy, sb * zx + cb * zy, zz])
+
     def flange_for(
         self,
         magnet_center_world: ArrayLike,

@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 
 import server.evaluation.closed_loop as closed_loop
+from algorithms.localization import Tracker
+from algorithms.propulsion import AutomaticPropulsion
 from server.cli import main
 from simulators.environments import load_scenario
 from simulators.world import Actuation
@@ -24,8 +26,8 @@ def test_a_closed_loop_insertion_is_driven_from_the_estimates(
     # Every AP step must receive exactly the tracker's latest estimate, never the true pose.
     estimates: list[np.ndarray] = []
     steps: list[np.ndarray] = []
-    real_update = closed_loop.Tracker.update
-    real_step = closed_loop.AutomaticPropulsion.step
+    real_update = Tracker.update
+    real_step = AutomaticPropulsion.step
 
     def update(self: Any, *args: Any, **kwargs: Any) -> Any:
         estimate = real_update(self, *args, **kwargs)
@@ -36,8 +38,8 @@ def test_a_closed_loop_insertion_is_driven_from_the_estimates(
         steps.append(np.array(position, dtype=float))
         return real_step(self, t_s, position, *args, **kwargs)
 
-    monkeypatch.setattr(closed_loop.Tracker, "update", update)
-    monkeypatch.setattr(closed_loop.AutomaticPropulsion, "step", step)
+    monkeypatch.setattr(Tracker, "update", update)
+    monkeypatch.setattr(AutomaticPropulsion, "step", step)
     scenario = load_scenario("pvc-straight")
     result = closed_loop.run_insertion(scenario, Actuation.RRMA, seed=0, time_limit_s=TIME_LIMIT_S)
 

@@ -1,0 +1,400 @@
+"""Trajectory following (TF, the paper's Algorithm 3): take the capsule along the path to a goal.
+
+Each control step, from the *estimated* capsule state:
+
+1. **Truncate and reference.** The path between the capsule and the goal is the desired
+   trajectory. A reference point s_ref runs along it toward the goal on the cruise-then-brake
+   profile of :func:`algorithms.reference.horizon_reference`; the MPC's horizon starts at
+   s_ref. s_ref is this follower's own state, advanced by the profile's speed each step, not
+   re-projected from the capsule (measured: restarting the reference at the capsule each step
+   makes the capsule lag at about 60 % of the cruise speed, because the reference's first
+   stages then always start at zero error). It waits for the capsule: it never runs more than
+   ``max_lead_m`` ahead of the capsule's projection on the path, so a capsule held back by a
+   fold is not pulled by an ever-growing error [A].
+2. **Robust MPC** (:class:`algorithms.mpc.RobustMPC`, built once, warm-started) gives the
+   desired magnetic force, at the MPC's own rate (its Δt).
+3. **Force → pose.** The actuator placement whose mean force over the strategy's cycle has
+   the wanted *horizontal* part (:func:`place_actuator_for_force` with ``vertical_free``): the
+   capsule rests on the lumen wall, which carries the vertical pull, so only the horizontal
+   force moves it; the one free unknown is fixed by staying near the preferred distance, so
+   small forces come from leaning the actuator and the distance changes only at the lean
+   limit. The shaft axis rolls the capsule about its estimated axis (ref §3.1).
+4. **Limits.** The actuator centre moves toward the placement at most at
+   ``max_actuator_speed_m_s`` (the arm's speed cap, as in automatic propulsion).
+
+The wall load in the MPC's friction is the capsule's weight less the vertical pull of the last
+placement (the lift unloads the contact, ref §3.2), bounded below.
+
+Arrival: once the reference has reached the goal, the follower is done when the estimated
+capsule centre has stayed within ``settle_tolerance_m`` of the goal along the path for
+``settle_time_s`` ("settled"), or ``settle_timeout_s`` after the reference arrived
+("timeout"), whichever is first.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from algorithms.actuation_force import (
+    ActuationStrategy,
+    ActuatorCommand,
+    PlacementLimits,
+    PlacementSolution,
+    place_actuator_for_force,
+)
+from algorithms.constants import GRAVITY_M_S2
+from algorithms.mpc import MPCConfig, RobustMPC
+from algorithms.path import Path
+from algorithms.reference import horizon_reference
+
+FloatArray = NDArray[np.float64]
+
+_UP = np.array([0.0, 0.0, 1.0])
+
+
+def mpc_config_for(strategy: ActuationStrategy, **changes: object) -> MPCConfig:
+    """The MPC configuration for an actuation strategy: its friction law and solver.
+
+    The smoothing speed ε of the friction µN·v/√(v² + ε²) is the contact's slip speed from
+    the capsule's roll (:mod:`algorithms.mpc`): under RRMA 25 mm/s (the ±90°, 1 Hz rocking);
+    under CRMA the continuous roll at the spin rate, ε = 2π f R (50 mm/s at 1 Hz, R = 8 mm);
+    under DMA there is no roll, so ε = 1 mm/s, a numerical smoothing of Coulomb friction,
+    solved with ipopt (the Gauss–Newton SQP fails on it, see :mod:`algorithms.mpc`).
+
+    Parameters
+    ----------
+    strategy : ActuationStrategy
+    **changes
+        Further :class:`MPCConfig` fields to set.
+    """
+    capsule_radius_m = 0.008  # [S] Ø16 mm capsule (DESIGN.md)
+    if strategy.kind == "RRMA":
+        epsilon = 0.025
+        solver = "sqp-qrqp"
+    elif strategy.kind == "CRMA":
+        epsilon = 2.0 * math.pi * strategy.crma_frequency_hz * capsule_radius_m
+        solver = "sqp-qrqp"
+    else:
+        epsilon = 0.001
+        solver = "ipopt"
+    settings: dict[str, object] = {
+        "friction_smoothing_m_s": epsilon,
+        "solver": solver,
+        "friction_nominal": FRICTION_NOMINAL,
+    }
+    settings.update(changes)
+    return MPCConfig(**settings)  # type: ignore[arg-type]
+
+
+FRICTION_NOMINAL = 0.2
+"""[A] µ_nom of TF's MPC: between dry PVC (0.2–0.4) and what the colon's folds and hoop load
+amount to; the scenarios ×{0.5, 1, 2} then span 0.1–0.4 (ref §5)."""
+
+
+@dataclass(frozen=True)
+class FollowerSettings:
+    """Trajectory-following parameters; all [A] unless marked."""
+
+    cruise_speed_m_s: float = 0.008
+    """Reference speed away from the goal: what the actuation does — automatic propulsion
+    under RRMA made 7.9–8.7 mm/s in closed loop (BENCHMARKS.md, Table I); the path is known,
+    so TF need not creep like an exploration (ref §8's 2–3 mm/s is the paper's setting)."""
+    decel_m_s2: float = 0.002
+    """Constant deceleration into the goal (16 mm of braking from 8 mm/s)."""
+    max_lead_m: float = 0.005
+    """Farthest the reference runs ahead of the capsule's projection on the path."""
+    distance_m: float = 0.15
+    """Preferred actuator–capsule distance (the AP's)."""
+    max_actuator_speed_m_s: float = 0.02
+    """Arm speed cap on the actuator centre."""
+    settle_tolerance_m: float = 0.0015
+    """Estimated distance to the goal *along the path* within which the capsule counts as
+    there (across the path the lumen decides where it lies: a goal point on a path that cuts
+    a bend's corner by a millimetre cannot be reached across it)."""
+    settle_time_s: float = 1.0
+    """How long it must stay there."""
+    settle_timeout_s: float = 10.0
+    """Give up settling this long after the reference reached the goal."""
+    placement_evaluations: int = 80
+    """Force evaluations allowed per placement solve (bounds its time, ~0.15 ms each)."""
+    min_normal_load_N: float = 0.01
+    """Lower bound of the MPC's wall load (the contact never fully unloads in the model)."""
+    capsule_mass_kg: float = 0.010
+    """[D] simulators.parameters.PhysicsParams.capsule_mass_g."""
+    limits: PlacementLimits = field(default_factory=PlacementLimits)
+
+    def __post_init__(self) -> None:
+        for name in (
+            "cruise_speed_m_s",
+            "decel_m_s2",
+            "max_lead_m",
+            "distance_m",
+            "max_actuator_speed_m_s",
+            "settle_tolerance_m",
+            "settle_time_s",
+            "settle_timeout_s",
+            "min_normal_load_N",
+            "capsule_mass_kg",
+        ):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ValueError(
+                    f"FollowerSettings.{name}: expected a positive number, got {value!r}"
+                )
+        if not isinstance(self.placement_evaluations, int) or self.placement_evaluations < 5:
+            raise ValueError("FollowerSettings.placement_evaluations: expected an integer >= 5")
+
+
+@dataclass(frozen=True)
+class FollowerStep:
+    """One step of the follower."""
+
+    command: ActuatorCommand
+    force_N: FloatArray
+    """(3,) the MPC's desired force, N."""
+    achieved_force_N: FloatArray
+    """(3,) the mean force predicted at the placement aimed for, N."""
+    reference_point_m: FloatArray
+    """(3,) the reference's point now, m."""
+    s_capsule: float
+    """The capsule's projection on the path, [0, 1]."""
+    s_reference: float
+    path_distance_m: float
+    """Distance of the estimated capsule centre to the path, m."""
+    done: bool
+    reason: str
+    """"" while running; "settled" or "timeout" when done."""
+    solved: bool
+    """Whether the MPC ran this step (it runs at its own Δt)."""
+    mpc_success: bool
+
+
+class TrajectoryFollower:
+    """Follows a path to one goal; a new follower (sharing the MPC) for each goal.
+
+    Parameters
+    ----------
+    path : Path
+        The whole path (s ∈ [0, 1]).
+    s_goal : float
+        The goal's path coordinate.
+    strategy : ActuationStrategy
+    mpc : RobustMPC
+        Built once by the caller and shared by the followers (it is reset here).
+    actuator_moment_Am2, capsule_moment_Am2 : float
+        |m_a| and |m_c|, A·m².
+    settings : FollowerSettings, optional
+    """
+
+    def __init__(
+        self,
+        path: Path,
+        s_goal: float,
+        strategy: ActuationStrategy,
+        mpc: RobustMPC,
+        actuator_moment_Am2: float,
+        capsule_moment_Am2: float,
+        settings: FollowerSettings | None = None,
+    ) -> None:
+        if not (math.isfinite(s_goal) and 0.0 <= s_goal <= 1.0):
+            raise ValueError(f"s_goal: expected a path coordinate in [0, 1], got {s_goal!r}")
+        self.path = path
+        self.s_goal = float(s_goal)
+        self.goal_point_m = np.asarray(path.point(self.s_goal), dtype=float)
+        self.strategy = strategy
+        self.mpc = mpc
+        self.settings = settings or FollowerSettings()
+        self._m_a = float(actuator_moment_Am2)
+        self._m_c = float(capsule_moment_Am2)
+        mpc.reset()
+        self._s_ref: float | None = None
+        self._sign = 1.0
+        self._last_t: float | None = None
+        self._next_solve_t = -math.inf
+        self._force = np.zeros(3)
+        self._placement: PlacementSolution | None = None
+        self._center: FloatArray | None = None
+        self._placement_capsule = np.zeros(3)
+        """Capsule position the current placement was solved at."""
+        self._moment_sign: int | None = None
+        self._axis_sign = 1.0
+        self._arrived_t: float | None = None
+        self._inside_since: float | None = None
+        self._last_success = True
+
+    @property
+    def s_reference(self) -> float | None:
+        return self._s_ref
+
+    def _advance_reference(self, s_c: float, dt: float) -> None:
+        cfg = self.settings
+        length = self.path.length_m
+        assert self._s_ref is not None
+        to_go = max(0.0, self._sign * (self.s_goal - self._s_ref)) * length
+        speed = min(cfg.cruise_speed_m_s, math.sqrt(2.0 * cfg.decel_m_s2 * to_go))
+        s_ref = self._s_ref + self._sign * speed * dt / length
+        # Never past the goal; never more than max_lead ahead of the capsule; never behind it.
+        lead = self._sign * (s_ref - s_c) * length
+        if lead > cfg.max_lead_m:
+            s_ref = s_c + self._sign * cfg.max_lead_m / length
+        s_ref = max(s_ref, s_c) if self._sign > 0 else min(s_ref, s_c)
+        s_ref = min(s_ref, self.s_goal) if self._sign > 0 else max(s_ref, self.s_goal)
+        # The reference only moves toward the goal.
+        self._s_ref = max(s_ref, self._s_ref) if self._sign > 0 else min(s_ref, self._s_ref)
+
+    def step(
+        self,
+        t_s: float,
+        position_m: FloatArray,
+        velocity_m_s: FloatArray,
+        heading: FloatArray | None,
+        moment_dir: FloatArray | None,
+        actuator_center_m: FloatArray | None = None,
+    ) -> FollowerStep:
+        """One control step from the estimated capsule state.
+
+        Parameters
+        ----------
+        t_s : float
+            Time, s (non-decreasing).
+        position_m, velocity_m_s : ndarray, shape (3,)
+            Estimated capsule centre (m) and velocity (m/s).
+        heading : ndarray, shape (3,), or None
+            Estimated capsule axis (either sign); None: the path's tangent.
+        moment_dir : ndarray, shape (3,), or None
+            Estimated capsule moment direction (keeps the actuator moment's sign).
+        actuator_center_m : ndarray, shape (3,), optional
+            Where the actuator is now (the first step starts from it; default: straight
+            above the capsule at the preferred distance).
+        """
+        cfg = self.settings
+        p = np.asarray(position_m, dtype=float)
+        v = np.asarray(velocity_m_s, dtype=float)
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            raise ValueError(f"position_m: expected 3 finite numbers, got {position_m!r}")
+        if v.shape != (3,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"velocity_m_s: expected 3 finite numbers, got {velocity_m_s!r}")
+        if self._last_t is not None and t_s < self._last_t:
+            raise ValueError(f"t_s: went backward ({t_s} < {self._last_t})")
+        dt = 0.0 if self._last_t is None else t_s - self._last_t
+        self._last_t = t_s
+        s_c, path_distance = self.path.closest(p)
+        if self._s_ref is None:
+            self._s_ref = s_c
+            self._sign = 1.0 if self.s_goal >= s_c else -1.0
+            self._center = (
+                np.asarray(actuator_center_m, dtype=float).copy()
+                if actuator_center_m is not None
+                else p + cfg.distance_m * _UP
+            )
+        self._advance_reference(s_c, dt)
+        assert self._s_ref is not None and self._center is not None
+
+        tangent = np.asarray(self.path.tangent(s_c), dtype=float)
+        travel = self._sign * tangent / float(np.linalg.norm(tangent))
+        axis = travel
+        if heading is not None:
+            h = np.asarray(heading, dtype=float)
+            norm = float(np.linalg.norm(h))
+            if norm > 0.0 and math.isfinite(norm):
+                h = h / norm
+                axis = h if h @ travel >= 0.0 else -h
+
+        solved = False
+        if t_s >= self._next_solve_t - 1e-9:
+            solved = True
+            mpc_dt = self.mpc.config.dt_s
+            self._next_solve_t = t_s + mpc_dt
+            refs, vrefs = horizon_reference(
+                self.path,
+                self._s_ref,
+                self.s_goal,
+                self.mpc.config.horizon,
+                mpc_dt,
+                cfg.cruise_speed_m_s,
+                cfg.decel_m_s2,
+            )
+            lift = 0.0 if self._placement is None else float(self._placement.achieved_force_N[2])
+            load = max(cfg.min_normal_load_N, cfg.capsule_mass_kg * GRAVITY_M_S2 - lift)
+            solution = self.mpc.solve(p, v, refs, vrefs, normal_load_N=load)
+            self._force = solution.force_N
+            self._last_success = solution.success
+            self._placement = place_actuator_for_force(
+                p,
+                axis,
+                self._force,
+                self.strategy,
+                self._m_a,
+                self._m_c,
+                limits=cfg.limits,
+                initial=self._placement,
+                t_s=t_s,
+                capsule_moment_dir=moment_dir,
+                moment_sign_hint=self._moment_sign,
+                vertical_free=True,
+                preferred_distance_m=cfg.distance_m,
+                max_evaluations=cfg.placement_evaluations,
+            )
+        assert self._placement is not None
+        # The placement is relative to the capsule: it moves with it between solves.
+        target = self._placement.command.center_m
+        if not solved:
+            target = target + (p - self._placement_capsule)
+        else:
+            self._placement_capsule = p.copy()
+        step_max = cfg.max_actuator_speed_m_s * dt
+        offset = target - self._center
+        distance = float(np.linalg.norm(offset))
+        if distance > step_max:
+            offset *= step_max / distance
+        self._center = self._center + offset
+        command = self.strategy.command(
+            t_s, p, axis, moment_dir, self._center, moment_sign_hint=self._moment_sign
+        )
+        self._moment_sign = command.moment_sign
+        command = replace(command, achieved_force_N=self._placement.achieved_force_N)
+
+        done, reason = self._arrival(t_s, s_c)
+        return FollowerStep(
+            command=command,
+            force_N=self._force.copy(),
+            achieved_force_N=self._placement.achieved_force_N.copy(),
+            reference_point_m=np.asarray(self.path.point(self._s_ref), dtype=float),
+            s_capsule=s_c,
+            s_reference=self._s_ref,
+            path_distance_m=path_distance,
+            done=done,
+            reason=reason,
+            solved=solved,
+            mpc_success=self._last_success,
+        )
+
+    def _arrival(self, t_s: float, s_c: float) -> tuple[bool, str]:
+        cfg = self.settings
+        if self._s_ref is None or abs(self._s_ref - self.s_goal) * self.path.length_m > 1e-6:
+            return False, ""
+        if self._arrived_t is None:
+            self._arrived_t = t_s
+        if abs(s_c - self.s_goal) * self.path.length_m <= cfg.settle_tolerance_m:
+            if self._inside_since is None:
+                self._inside_since = t_s
+            if t_s - self._inside_since >= cfg.settle_time_s:
+                return True, "settled"
+        else:
+            self._inside_since = None
+        if t_s - self._arrived_t >= cfg.settle_timeout_s:
+            return True, "timeout"
+        return False, ""
+
+
+__all__ = [
+    "FRICTION_NOMINAL",
+    "FollowerSettings",
+    "FollowerStep",
+    "TrajectoryFollower",
+    "mpc_config_for",
+]

@@ -1,0 +1,186 @@
+"""A simulated station stepped in lock-step with its controller, for the evaluation harness.
+
+It closes the loop the way the daemon does, without a clock: the simulated world's
+magnetometer frames go to the real localizer (:class:`algorithms.localization.Tracker`) with
+the arm's and motor's *reported* poses at each sensor's sample instant; at the control rate the
+controller gets the newest estimate and returns an actuator command (or ``None``: hold); the
+command goes to the simulated arm (``servoL`` to the flange pose) and motor. The true capsule
+pose is recorded beside, only for scoring.
+
+While the tracker has no fresh estimate no command is sent (the controller gets ``None``'s
+estimate status and holds): the arm stays and the motor keeps its last set-point, the safe
+behaviour of a station that does not know where the capsule is.
+
+A station can be copied (:func:`copy.deepcopy`) between phases, so several withdrawal
+methods start from the same insertion.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from algorithms.actuation import nearest_turn
+from algorithms.actuation_force import ActuatorCommand, reversed_shaft
+from algorithms.localization import Tracker
+from algorithms.localization.report_history import ActuatorReportHistory
+from algorithms.localization.types import Estimate
+from server.station_model import array_model_for
+from simulators.environments import Scenario
+from simulators.world import Actuation, World
+
+FloatArray = NDArray[np.float64]
+
+CONTROL_RATE_HZ = 20.0
+"""Rate of controller steps (new arm targets and motor commands); the AP's range is 10–50 Hz
+and the MPC solves every other step (its Δt is 0.1 s)."""
+BACKGROUND_SWEEPS = 20
+"""Frames averaged for the background capture (station with no magnets), as the tests do."""
+
+Controller = Callable[[float, Estimate | None, FloatArray], ActuatorCommand | None]
+"""(t_s, newest estimate or None, reported actuator centre (3,)) → command or None (hold)."""
+
+
+class _ActuatorLink:
+    """Turns actuator commands into arm and motor commands, from reported angles only."""
+
+    def __init__(self, world: World) -> None:
+        self.world = world
+        self._psi0: float | None = None
+
+    def send(self, command: ActuatorCommand) -> None:
+        world = self.world
+        # Keep the shaft the way round the arm holds it (reversed_shaft: the same actuation).
+        if float(world.kinematics.shaft_world(world.arm.rotation_base) @ command.spin_axis) < 0:
+            command = reversed_shaft(command)
+        flange_position, flange_rotation = world.kinematics.flange_for(
+            command.center_m, command.spin_axis, world.arm.rotation_base
+        )
+        world.arm.servo_l(flange_position, flange_rotation)
+        max_speed = math.radians(world.motor_params.max_speed_dps)
+        if command.motor_mode == "speed":
+            world.motor.command_speed(command.motor_target)
+            self._psi0 = None
+            return
+        # The position target is relative to the swing centre (psi0 = 0 in the strategy):
+        # turn the centre direction into a motor angle, kept on the turn of the previous
+        # centre (not of the encoder, which swings ±A about it) so the centre never jumps.
+        psi0 = world.kinematics.motor_angle_for(flange_rotation, command.moment_center_dir)
+        reference = self._psi0 if self._psi0 is not None else world.motor.encoder_angle_rad()
+        self._psi0 = nearest_turn(psi0, reference)
+        world.motor.command_position(self._psi0 + command.motor_target, max_speed)
+
+
+class LockStepStation:
+    """World + localizer + actuator link + truth history, advanced together.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    actuation : Actuation or {"dma", "crma", "rrma"}
+        Which capsule is in the tube (threaded for CRMA).
+    seed : int
+        Fixes the station's errors, the tissue and all noise.
+    """
+
+    def __init__(self, scenario: Scenario, actuation: Actuation | str, seed: int) -> None:
+        self.scenario = scenario
+        self.actuation = Actuation(actuation)
+        self.seed = seed
+        self.world = World(scenario, self.actuation, seed=seed)
+        self.tracker = Tracker(array_model_for(self.world, BACKGROUND_SWEEPS))
+        self.tracker.hint_direction(scenario.tube.sample(0.0).tangent)
+        self._link = _ActuatorLink(self.world)
+        self._reports = ActuatorReportHistory(capacity=512)
+        self._truth = ActuatorReportHistory(capacity=512)  # true capsule centre, scoring only
+        self.latest: Estimate | None = None
+        self.frames = 0
+        self.lost_frames = 0
+        self._square_error = 0.0
+        self._scored = 0
+        self._t_control = self.world.t_s
+        self._record()
+
+    # ------------------------------------------------------------------------- scoring
+
+    @property
+    def t_s(self) -> float:
+        return self.world.t_s
+
+    def true_position(self) -> FloatArray:
+        """The true capsule centre now, m (scoring only)."""
+        return np.asarray(self.world.capsule.state().position, dtype=float)
+
+    @property
+    def position_rmse_m(self) -> float:
+        """RMS of |estimate − truth| over the frames with a fresh estimate, m."""
+        return math.sqrt(self._square_error / self._scored) if self._scored else math.nan
+
+    # --------------------------------------------------------------------------- loop
+
+    def _record(self) -> None:
+        world = self.world
+        reported = world.reported_actuator_pose()
+        self._reports.add(world.t_s, reported.center_m, reported.moment_Am2)
+        state = world.capsule.state()
+        self._truth.add(world.t_s, state.position, state.moment_dir)
+
+    def run(
+        self,
+        controller: Controller,
+        until: Callable[[], bool],
+        time_limit_s: float,
+        on_control: Callable[[float], None] | None = None,
+    ) -> bool:
+        """Step until ``until()`` is true (checked after every world step) or the time limit.
+
+        Parameters
+        ----------
+        controller : Controller
+            Called at :data:`CONTROL_RATE_HZ`.
+        until : callable
+            Ends the run when it returns True.
+        time_limit_s : float
+            Absolute simulated time at which the run stops anyway, s.
+        on_control : callable, optional
+            Called with the time before each controller step (an evaluation's observer, such
+            as a simulated tele-operator watching the screen).
+
+        Returns
+        -------
+        bool
+            True if ``until`` ended the run, False at the time limit.
+        """
+        world = self.world
+        period = 1.0 / CONTROL_RATE_HZ
+        while world.t_s < time_limit_s:
+            if world.t_s >= self._t_control - 1e-9:
+                self._t_control += period
+                if on_control is not None:
+                    on_control(world.t_s)
+                fresh = self.latest if self.latest is not None else None
+                reported = world.reported_actuator_pose().center_m
+                command = controller(world.t_s, fresh, np.asarray(reported, dtype=float))
+                if command is not None:
+                    self._link.send(command)
+            new_frames = world.advance_to(world.t_s + world.dt_s)
+            self._record()
+            for frame in new_frames:
+                centers, moments = self._reports.at(frame.sample_t_s)
+                self.latest = self.tracker.update(
+                    frame.t_s, frame.B_T, frame.usable, centers, moments
+                )
+                self.frames += 1
+                if self.latest.status.has_estimate:
+                    true_position, _ = self._truth.at(np.array([frame.sample_t_s.mean()]))
+                    error = self.latest.position_m - true_position[0]
+                    self._square_error += float(np.sum(np.square(error)))
+                    self._scored += 1
+                else:
+                    self.lost_frames += 1
+            if until():
+                return True
+        return False

@@ -1,0 +1,210 @@
+"""The Navigator: its workflow rules, snapshots, and a whole short examination in closed loop."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from algorithms.actuation import actuator_spin_axis
+from algorithms.actuation_force import (
+    ActuationStrategy,
+    mean_force_over_rotation,
+    place_actuator_for_force,
+)
+from algorithms.localization.types import Estimate, Status
+from algorithms.navigator import (
+    NavigationError,
+    Navigator,
+    NavigatorPhase,
+    WithdrawalMethod,
+)
+from algorithms.teleop import JogCommand
+from server.evaluation.navigation import run_examination, visit_order
+from simulators.environments import Scenario, parse_scenario
+
+M_A, M_C = 67.7, 0.96
+
+
+def _estimate(t: float, p: np.ndarray, v: np.ndarray | None = None) -> Estimate:
+    return Estimate(
+        t_s=t,
+        position_m=np.asarray(p, dtype=float),
+        moment_dir=np.array([0.0, 0.0, 1.0]),
+        heading=np.array([1.0, 0.0, 0.0]),
+        velocity_m_s=np.zeros(3) if v is None else np.asarray(v, dtype=float),
+        residual_T=1e-7,
+        quality=1.0,
+        status=Status.TRACKING,
+        sensors_used=25,
+        solve_time_s=0.0,
+        actuator_position_m=np.array([0.0, 0.0, 0.25]),
+        actuator_moment_Am2=np.array([M_A, 0.0, 0.0]),
+        iterations=3,
+    )
+
+
+def _inserted_navigator() -> Navigator:
+    """A Navigator whose insertion recorded a straight 100 mm run along x at 5 mm/s."""
+    nav = Navigator([1.0, 0.0, 0.0])
+    nav.start_insertion(0.0)
+    for k in range(400):
+        t = 0.05 * k
+        nav.step(t, _estimate(t, np.array([-0.05 + 0.005 * t, 0.0, 0.09]), np.array([0.005, 0, 0])))
+    nav.finish_insertion(20.0)
+    return nav
+
+
+def test_the_workflow_refuses_steps_out_of_order_and_names_why() -> None:
+    nav = Navigator([1.0, 0.0, 0.0])
+    for call in (
+        lambda: nav.finish_insertion(0.0),
+        lambda: nav.generate_path(),
+        lambda: nav.set_goals([0.5]),
+        lambda: nav.start_withdrawal(0.0, "tf"),
+        lambda: nav.pause(0.0),
+    ):
+        with pytest.raises(NavigationError, match="not allowed in phase idle"):
+            call()
+    with pytest.raises(NavigationError, match="no path"):
+        nav.snap([0.0, 0.0, 0.0])
+    nav.start_insertion(0.0)
+    with pytest.raises(NavigationError, match="not allowed in phase insertion"):
+        nav.start_insertion(0.0)
+    nav.pause(1.0)
+    # Paused: the step holds (no command) even with a fresh estimate.
+    step = nav.step(1.0, _estimate(1.0, np.array([0.0, 0.0, 0.09])))
+    assert step.mode == "hold" and step.command is None
+    with pytest.raises(NavigationError, match="already paused"):
+        nav.pause(1.0)
+    nav.resume(1.0)
+    assert nav.step(1.05, _estimate(1.05, np.array([0.0, 0.0, 0.09]))).mode == "ap"
+
+
+def test_no_fresh_estimate_means_hold() -> None:
+    nav = Navigator([1.0, 0.0, 0.0])
+    nav.start_insertion(0.0)
+    assert nav.step(0.0, None).command is None
+    lost = _estimate(0.1, np.array([0.0, 0.0, 0.09]))
+    lost = Estimate(**{**lost.__dict__, "status": Status.LOST})
+    assert nav.step(0.1, lost).command is None
+    assert nav.insertion_samples()[0].size == 0  # nothing recorded from a lost frame
+
+
+def test_path_goals_and_visits_follow_the_paper_protocol() -> None:
+    nav = _inserted_navigator()
+    path = nav.generate_path()
+    assert nav.phase is NavigatorPhase.GOALS
+    # The recorded run was 100 mm long and straight: so is the path (to the thinning's blur).
+    assert path.length_m == pytest.approx(0.1, abs=0.003)
+    assert nav.snap(path.point(0.3) + np.array([0.0, 0.004, 0.0])) == pytest.approx(0.3, abs=1e-3)
+    with pytest.raises(NavigationError, match=r"goals_s\[1\]"):
+        nav.set_goals([0.2, 1.5])
+    assert nav.goals == ()  # a refused call changes nothing
+    nav.set_goals([0.7, 0.3], ["polyp", "ulcer"])
+    with pytest.raises(NavigationError, match="method"):
+        nav.start_withdrawal(0.0, "walk")
+    with pytest.raises(NavigationError, match="no goal with index 2"):
+        nav.start_withdrawal(0.0, "tf", [0, 2])
+    nav.start_withdrawal(20.0, WithdrawalMethod.TF)
+    # Default order: the goals as listed, then the first revisited.
+    assert nav.visits == (0, 1, 0)
+    assert visit_order((0.35, 0.75)) == [1, 0, 1]
+    with pytest.raises(NavigationError, match="tele-operated"):
+        nav.submit_jog(JogCommand("forward", 0.002, 0.5, 20.0))
+
+
+def test_snapshot_restores_path_and_goals_for_a_resume() -> None:
+    nav = _inserted_navigator()
+    path = nav.generate_path()
+    nav.set_goals([0.25, 0.6], ["a", "b"])
+    snap = nav.snapshot()
+    again = Navigator.restore(snap, [1.0, 0.0, 0.0])
+    assert again.phase is NavigatorPhase.GOALS
+    assert again.path is not None
+    for s in (0.0, 0.4, 1.0):
+        assert np.allclose(again.path.point(s), path.point(s), atol=1e-9)
+    assert [g.name for g in again.goals] == ["a", "b"]
+    assert [g.s for g in again.goals] == [0.25, 0.6]
+    with pytest.raises(NavigationError, match="snapshot"):
+        Navigator.restore({"schema": "other"}, [1.0, 0.0, 0.0])
+
+
+def test_teleop_visit_ends_when_the_operator_confirms() -> None:
+    nav = _inserted_navigator()
+    nav.generate_path()
+    nav.set_goals([0.5])
+    nav.start_withdrawal(20.0, "teleop")
+    p = np.array([0.05, 0.0, 0.09])
+    nav.step(20.0, _estimate(20.0, p))  # the visit begins
+    assert nav.submit_jog(JogCommand("backward", 0.002, 0.5, 20.0))
+    step = nav.step(20.1, _estimate(20.1, p), actuator_center_m=p + np.array([0.0, 0.0, 0.15]))
+    assert step.mode == "teleop" and step.command is not None
+    nav.confirm_goal(30.0)
+    [result] = nav.results
+    assert result.reached and result.reason == "operator-done"
+    assert nav.phase is NavigatorPhase.COMPLETE
+
+
+def test_placement_for_a_wall_supported_force_matches_the_horizontal_force() -> None:
+    # Independent check: the mean force at the returned placement, recomputed directly.
+    strategy = ActuationStrategy()
+    p_c = np.array([0.0, 0.0, 0.09])
+    axis = np.array([1.0, 0.0, 0.0])
+    previous = None
+    for fx, fy in ((0.0, 0.0), (3e-3, 0.0), (8e-3, 2e-3), (-5e-3, 0.0), (20e-3, -4e-3)):
+        sol = place_actuator_for_force(
+            p_c, axis, np.array([fx, fy, 0.0]), strategy, M_A, M_C,
+            vertical_free=True, initial=previous,
+        )  # fmt: skip
+        previous = sol
+        center = sol.command.center_m
+        r_hat = (p_c - center) / np.linalg.norm(p_c - center)
+        force = mean_force_over_rotation(
+            p_c, axis, center, actuator_spin_axis(r_hat, axis), M_A, M_C,
+            "reciprocal", strategy.rrma_amplitude_rad, 0.0, 36,
+        ).force_N  # fmt: skip
+        assert force[:2] == pytest.approx([fx, fy], abs=2e-5)
+        # Forces this small come from leaning at the preferred distance (the prior).
+        assert sol.distance_m == pytest.approx(0.15, abs=2e-3)
+        # The actuator leans toward the wanted force.
+        if math.hypot(fx, fy) > 0:
+            lean = center[:2] - p_c[:2]
+            assert lean @ np.array([fx, fy]) > 0
+    # Beyond what the lean limit gives at 15 cm (33 mN at 60°), it comes closer.
+    strong = place_actuator_for_force(
+        p_c, axis, np.array([0.04, 0.0, 0.0]), strategy, M_A, M_C, vertical_free=True
+    )
+    assert strong.distance_m < 0.149
+    assert strong.lead_angle_rad == pytest.approx(math.radians(60.0), abs=1e-3)
+
+
+def _short_tube() -> Scenario:
+    data = {
+        "name": "short-straight",
+        "material": "pvc",
+        "centerline_mm": [[-60, 0, 90], [60, 0, 90]],
+        "radius_mm": 10.0,
+        "goals_s": [0.35, 0.7],
+    }
+    return parse_scenario(data, "test")
+
+
+def test_a_whole_short_examination_runs_closed_loop_in_seconds() -> None:
+    # Insertion by AP, the path from the estimates, two goals, withdrawal by TF and by
+    # backward AP, each from a copy of the same station; scored against the truth.
+    result = run_examination(_short_tube(), seed=3, methods=("tf", "backward-ap"))
+    assert result.inserted
+    assert result.path_length_m == pytest.approx(0.12, abs=0.01)
+    tf = result.withdrawals["tf"]
+    assert tf.complete and [v.goal_index for v in tf.visits] == [1, 0, 1]
+    for v in tf.visits:
+        assert v.reached
+        # Bound: localization (~1 mm RMS here), the settle band along the path (1.5 mm) and
+        # the wall's lateral play (lumen 10 mm less capsule 8 mm): 4.5 mm.
+        assert v.accuracy_m < 0.0045
+        assert v.speed_m_s > 0.001
+    assert tf.repeatability_m is not None and tf.repeatability_m < 0.003
+    bap = result.withdrawals["backward-ap"]
+    assert bap.complete and len(bap.visits) == 3
