@@ -100,10 +100,16 @@ def dipole_field_gradient(r: FloatArray, m: FloatArray) -> FloatArray:
         u = r / rn[..., None]
         scale = 3.0 * K_DIPOLE / (r2 * r2)
         um = np.einsum("...i,...i->...", u, m)
-        mu = np.einsum("...i,...j->...ij", m, u)
-        uu = np.einsum("...i,...j->...ij", u, u)
-        term = mu + np.swapaxes(mu, -1, -2) + um[..., None, None] * (np.eye(3) - 5.0 * uu)
-        return scale[..., None, None] * term
+        # Outer products by broadcasting, and the sum built in place: the same products and
+        # sums as the textbook expression, with fewer temporaries (a hot path).
+        term = m[..., :, None] * u[..., None, :]
+        term = term + np.swapaxes(term, -1, -2)
+        iso = u[..., :, None] * u[..., None, :]
+        iso *= -5.0
+        iso += np.eye(3)
+        term += um[..., None, None] * iso
+        term *= scale[..., None, None]
+        return term
 
 
 def field_of_sources(

@@ -61,6 +61,9 @@ from algorithms.magnetics import K_DIPOLE
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 
+_Terms = tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]
+"""r, m, B, 1/r², k/r³, r·m of one state (:func:`_dipole_terms`)."""
+
 N_BASE_PARAMS = 12
 """Unknowns without the capsule moment scale."""
 SLICE_POSITION = slice(0, 3)
@@ -114,6 +117,9 @@ class Problem:
     actuator_prior : ActuatorPrior, optional
         Prior on the actuator correction; the station's (:meth:`ActuatorPrior.from_model`)
         if omitted.
+    pose_checked : bool
+        The actuator pose arrays come from :func:`as_per_sensor` already ((S, 3), finite):
+        skip re-checking them (a caller's hot path).
 
     Attributes
     ----------
@@ -125,6 +131,7 @@ class Problem:
     """
 
     __slots__ = (
+        "_terms",
         "act_base",
         "act_center",
         "act_moment",
@@ -150,6 +157,8 @@ class Problem:
         refine_capsule_moment: bool = False,
         capsule_moment_sigma_rel: float = 0.05,
         actuator_prior: ActuatorPrior | None = None,
+        *,
+        pose_checked: bool = False,
     ) -> None:
         S = model.n_sensors
         B = np.asarray(B_T, dtype=float)
@@ -158,8 +167,13 @@ class Problem:
         idx = np.asarray(sensors, dtype=np.intp)
         if idx.ndim != 1 or idx.size == 0 or idx.min() < 0 or idx.max() >= S:
             raise ValueError(f"sensors: expected a non-empty list of indices in 0..{S - 1}")
-        centers = as_per_sensor(actuator_center_m, S, "actuator_center_m")
-        moments = as_per_sensor(actuator_moment_Am2, S, "actuator_moment_Am2")
+        if pose_checked:
+            # The caller has passed both through as_per_sensor already (the tracker's hot
+            # path): (S, 3) float arrays with finite entries.
+            centers, moments = actuator_center_m, actuator_moment_Am2
+        else:
+            centers = as_per_sensor(actuator_center_m, S, "actuator_center_m")
+            moments = as_per_sensor(actuator_moment_Am2, S, "actuator_moment_Am2")
         self.model = model
         self.sensors = idx
         self.positions = np.ascontiguousarray(model.sensor_positions_m[idx].T)
@@ -177,6 +191,7 @@ class Problem:
         self.actuator_prior = (
             actuator_prior if actuator_prior is not None else ActuatorPrior.from_model(model)
         )
+        self._terms: tuple[PoseState, _Terms] | None = None
 
     @property
     def n_sensors(self) -> int:
@@ -195,8 +210,7 @@ class Problem:
             σ_i, T.
         """
         n = self.n_sensors
-        r, m = _displacements(self, state)
-        B, inv_r2, _, _ = _dipole(r, m)
+        _, _, B, inv_r2, _, _ = _dipole_terms(self, state)
         sigma = sensor_sigmas(
             self.model, B[:, :n], B[:, n:], np.sqrt(inv_r2[:n]), np.sqrt(inv_r2[n:])
         )
@@ -206,8 +220,7 @@ class Problem:
     def predicted(self, state: PoseState) -> FloatArray:
         """Predicted field of both magnets at the used sensors, shape (3, n), T."""
         n = self.n_sensors
-        r, m = _displacements(self, state)
-        B = _dipole(r, m)[0]
+        B = _dipole_terms(self, state)[2]
         out: FloatArray = B[:, :n] + B[:, n:]
         return out
 
@@ -291,11 +304,35 @@ def _displacements(problem: Problem, state: PoseState) -> tuple[FloatArray, Floa
     return r, m
 
 
+def _dipole_terms(problem: Problem, state: PoseState) -> _Terms:
+    """:func:`_displacements` and :func:`_dipole` at ``state``, remembered for one state.
+
+    Within a frame the same state is evaluated more than once (the weights and the first
+    solver step at the start; the last accepted step and the detection test at the end), so
+    the problem keeps the terms of the state it last saw. A :class:`PoseState` is immutable
+    and the problem's data do not change after construction, so the identity of the state
+    is a sufficient key. The arrays returned are shared: callers must not modify them.
+
+    Returns
+    -------
+    r, m : ndarray, shape (3, 2n)
+        Displacements and moments (capsule columns, then actuator columns).
+    B, inv_r2, k_r3, rm
+        As :func:`_dipole`.
+    """
+    cached = problem._terms
+    if cached is not None and cached[0] is state:
+        return cached[1]
+    r, m = _displacements(problem, state)
+    terms = (r, m, *_dipole(r, m))
+    problem._terms = (state, terms)
+    return terms
+
+
 def residual(problem: Problem, state: PoseState) -> FloatArray:
     """Whitened data residuals (B̂ − b)/σ, component-major, shape (3n,)."""
     n = problem.n_sensors
-    r, m = _displacements(problem, state)
-    B = _dipole(r, m)[0]
+    B = _dipole_terms(problem, state)[2]
     out: FloatArray = ((B[:, :n] + B[:, n:] - problem.measured) * problem.inv_sigma).reshape(-1)
     return out
 
@@ -304,11 +341,11 @@ def evaluate_transposed(problem: Problem, state: PoseState) -> tuple[FloatArray,
     """:func:`evaluate` with the Jacobian transposed, shape (P, 3n): the layout the solver
     wants (rows are contiguous per unknown, and JᵀJ = Jt Jtᵀ)."""
     n = problem.n_sensors
-    r, m = _displacements(problem, state)
-    B, inv_r2, k_r3, rm = _dipole(r, m)
+    r, m, B, inv_r2, k_r3, rm = _dipole_terms(problem, state)
     w = problem.inv_sigma
     e = ((B[:, :n] + B[:, n:] - problem.measured) * w).reshape(-1)
 
+    # Blocks are written straight into Jt (``out=``): the same arithmetic, fewer copies.
     Jt = np.empty((problem.n_params, 3, n))
     # Positions: ∂B/∂(source position) = −G, G_ij = 3k/r⁵ [m_i r_j + r_i m_j + (r·m) δ_ij
     # − 5 (r·m) r_i r_j / r²]. G is symmetric, so its rows are the Jacobian's rows as well.
@@ -317,17 +354,19 @@ def evaluate_transposed(problem: Problem, state: PoseState) -> tuple[FloatArray,
     G = mr + mr.transpose(1, 0, 2)
     G -= (5.0 * rm * inv_r2) * (r[:, None, :] * r[None, :, :])
     G.reshape(9, -1)[::4] += rm
-    G *= -c
-    Jt[SLICE_POSITION] = G[:, :, :n]
-    Jt[SLICE_ACT_OFFSET] = G[:, :, n:]
+    minus_c = -c
+    np.multiply(G[:, :, :n], minus_c[:n], out=Jt[SLICE_POSITION])
+    np.multiply(G[:, :, n:], minus_c[n:], out=Jt[SLICE_ACT_OFFSET])
     # Chart: ∂B/∂u_k = M · D e_k, the field of the moment M e_k (k = 1, 2).
     rc = r[:, :n]
     M = problem.capsule_moment * state.capsule_scale
     e1, e2 = tangent_basis(state.moment_dir)
     E = np.array((e1, e2)) * M
     rE = E @ rc
-    Jt[SLICE_CHART] = k_r3[:n] * (
-        (3.0 * inv_r2[:n]) * rE[:, None, :] * rc[None, :, :] - E[:, :, None]
+    np.multiply(
+        k_r3[:n],
+        (3.0 * inv_r2[:n]) * rE[:, None, :] * rc[None, :, :] - E[:, :, None],
+        out=Jt[SLICE_CHART],
     )
     # Actuator rotation (left increment δω): δB = k/r³ (3/r² r (a×r)ᵀ + [a]×) δω, so
     # row k, component i: 3k/r⁵ r_i (a×r)_k + k/r³ [a]×_ik.
@@ -337,7 +376,8 @@ def evaluate_transposed(problem: Problem, state: PoseState) -> tuple[FloatArray,
     q[0] = a[1] * ra[2] - a[2] * ra[1]
     q[1] = a[2] * ra[0] - a[0] * ra[2]
     q[2] = a[0] * ra[1] - a[1] * ra[0]
-    rot = c[n:] * q[:, None, :] * ra[None, :, :]
+    rot = Jt[SLICE_ACT_ROTATION]
+    np.multiply(c[n:] * q[:, None, :], ra[None, :, :], out=rot)
     ka = k_r3[n:] * a
     rot[1, 0] -= ka[2]
     rot[2, 0] += ka[1]
@@ -345,11 +385,10 @@ def evaluate_transposed(problem: Problem, state: PoseState) -> tuple[FloatArray,
     rot[2, 1] -= ka[0]
     rot[0, 2] -= ka[1]
     rot[1, 2] += ka[0]
-    Jt[SLICE_ACT_ROTATION] = rot
     # Scales: the fields are linear in them.
-    Jt[INDEX_ACT_SCALE] = B[:, n:] / state.actuator_scale
+    np.divide(B[:, n:], state.actuator_scale, out=Jt[INDEX_ACT_SCALE])
     if problem.refine:
-        Jt[INDEX_CAPSULE_SCALE] = B[:, :n] / state.capsule_scale
+        np.divide(B[:, :n], state.capsule_scale, out=Jt[INDEX_CAPSULE_SCALE])
     Jt *= w
     return e, Jt.reshape(problem.n_params, 3 * n)
 
@@ -388,8 +427,7 @@ def detection_chi2(problem: Problem, state: PoseState) -> tuple[float, float]:
     with_capsule, without_capsule : float
     """
     n = problem.n_sensors
-    r, m = _displacements(problem, state)
-    B = _dipole(r, m)[0]
+    B = _dipole_terms(problem, state)[2]
     w = problem.inv_sigma
     without = (B[:, n:] - problem.measured) * w
     with_ = without + B[:, :n] * w

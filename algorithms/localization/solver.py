@@ -104,8 +104,10 @@ def solve_problem(
     iterations = 0
     converged = False
     stuck = not math.isfinite(cost)
+    A_at_x: FloatArray | None = None  # JᵀJ at x, once formed (reused for the covariance)
     while not (converged or stuck) and iterations < max_iterations:
         A = Jt @ Jt.T + Jp.T @ Jp
+        A_at_x = A
         g = Jt @ e + Jp.T @ ep
         scale = np.maximum(np.diag(A), 1e-30)
         accepted = False
@@ -114,7 +116,7 @@ def solve_problem(
             try:
                 damped = A.copy()
                 damped.flat[:: damped.shape[0] + 1] += lam * scale
-                delta = np.linalg.solve(damped, -g).astype(np.float64)
+                delta = np.linalg.solve(damped, -g).astype(np.float64, copy=False)
             except np.linalg.LinAlgError:
                 delta = None
             if delta is not None:
@@ -133,18 +135,19 @@ def solve_problem(
                     nu = 2.0
                     converged = cost - cost_t < chi2_tol
                     x, e, Jt, ep, Jp, cost = trial, e_t, Jt_t, ep_t, Jp_t, cost_t
+                    A_at_x = None
                     accepted = True
                     continue
             lam *= nu
             nu *= 2.0
             stuck = lam > _LAMBDA_MAX
 
-    A = Jt @ Jt.T + Jp.T @ Jp
+    A_final = A_at_x if A_at_x is not None else Jt @ Jt.T + Jp.T @ Jp
     covariance: FloatArray
     try:
-        covariance = np.linalg.inv(A).astype(np.float64)
+        covariance = np.linalg.inv(A_final).astype(np.float64, copy=False)
     except np.linalg.LinAlgError:
-        covariance = np.full_like(A, np.inf)
+        covariance = np.full_like(A_final, np.inf)
     chi2 = float(e @ e)
     rows = e.size
     capsule_unknowns = 6 if refine else 5

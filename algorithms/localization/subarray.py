@@ -115,20 +115,54 @@ def select_subarray(
     centers = as_per_sensor(np.asarray(actuator_center_m, dtype=float), S, "actuator_center_m")
     moments = as_per_sensor(np.asarray(actuator_moment_Am2, dtype=float), S, "actuator_moment_Am2")
     M = model.capsule_moment_Am2 if capsule_moment_Am2 is None else float(capsule_moment_Am2)
-
-    positions = model.sensor_positions_m
-    capsule = dipole_field(positions - p, M * d / np.linalg.norm(d))
-    actuator = dipole_field(positions - centers, moments)
-    limit = saturation_fraction * model.full_scale_T
-    saturated = np.abs(model.background_T + capsule + actuator).sum(axis=1) > limit
+    measured: FloatArray | None = None
     if measured_T is not None:
         measured = np.asarray(measured_T, dtype=float)
         if measured.shape != (S, 3):
             raise ValueError(f"measured_T: expected shape ({S}, 3), got {measured.shape}")
+    return select_checked(
+        model, mask, p, d, centers, moments, size, min_count, saturation_fraction,
+        dominance_ratio, measured, M,
+    )  # fmt: skip
+
+
+def select_checked(
+    model: ArrayModel,
+    usable: NDArray[np.bool_],
+    p: FloatArray,
+    d: FloatArray,
+    centers: FloatArray,
+    moments: FloatArray,
+    size: int,
+    min_count: int,
+    saturation_fraction: float,
+    dominance_ratio: float,
+    measured: FloatArray | None,
+    capsule_moment_Am2: float,
+) -> IntArray:
+    """:func:`select_subarray` on inputs its caller has already checked (the tracker's hot
+    path): ``usable`` a bool (S,) array, ``p`` and ``d`` finite (3,) float arrays,
+    ``centers`` and ``moments`` finite (S, 3) float arrays, ``measured`` (S, 3) or None."""
+    S = model.n_sensors
+    positions = model.sensor_positions_m
+    # Both magnets in one pass of the kernel (rows [0, S) the capsule, [S, 2S) the actuator):
+    # the same values as two calls, for half the per-call overhead.
+    r = np.empty((2 * S, 3))
+    np.subtract(positions, p, out=r[:S])
+    np.subtract(positions, centers, out=r[S:])
+    m = np.empty((2 * S, 3))
+    m[:S] = capsule_moment_Am2 * d / np.linalg.norm(d)
+    m[S:] = moments
+    fields = dipole_field(r, m)
+    capsule = fields[:S]
+    actuator = fields[S:]
+    limit = saturation_fraction * model.full_scale_T
+    saturated = np.abs(model.background_T + capsule + actuator).sum(axis=1) > limit
+    if measured is not None:
         with np.errstate(invalid="ignore"):
             saturated |= ~(np.abs(measured).sum(axis=1) <= limit)
     dominated = np.linalg.norm(actuator, axis=1) > dominance_ratio * np.linalg.norm(capsule, axis=1)
-    candidates = mask & ~saturated
+    candidates = usable & ~saturated
 
     order = np.argsort(np.hypot(positions[:, 0] - p[0], positions[:, 1] - p[1]), kind="stable")
     window = order[:size]

@@ -68,7 +68,7 @@ from numpy.typing import ArrayLike, NDArray
 from algorithms.localization import model as mm
 from algorithms.localization.initialization import SearchGrid, global_search
 from algorithms.localization.solver import solve_problem
-from algorithms.localization.subarray import select_subarray
+from algorithms.localization.subarray import select_checked, select_subarray
 from algorithms.localization.types import (
     ActuatorPrior,
     ArrayModel,
@@ -176,8 +176,10 @@ class SensorCalibration:
             sigma = np.ones(12)
         self._prior_info = np.diag(1.0 / sigma**2)
         self._limit = 5.0 * sigma
-        self._info = np.zeros((S, 12, 12))
-        self._vec = np.zeros((S, 12))
+        # The statistics, sensors on the last axis (the layout of the per-frame update).
+        # The statistics Σ Hᵀ H / σ² and Σ Hᵀ r / σ² in the compressed layout of
+        # :func:`_normal_rows` (sensors on the last axis).
+        self._stats = np.zeros((_STAT_ROWS, S))
         self._t = -math.inf
         self._frames = 0
         self.matrix: FloatArray = np.zeros((S, 3, 3))
@@ -188,8 +190,7 @@ class SensorCalibration:
 
     def reset(self) -> None:
         """Forget everything learnt."""
-        self._info[:] = 0.0
-        self._vec[:] = 0.0
+        self._stats[:] = 0.0
         self._t = -math.inf
         self._frames = 0
         self.matrix[:] = 0.0
@@ -238,21 +239,27 @@ class SensorCalibration:
         model = self.model
         state = result.state
         cov = result.covariance
+        n = sensors.size
         pos = model.sensor_positions_m[sensors]
         mc = (model.capsule_moment_Am2 * state.capsule_scale) * state.moment_dir
         c, m = mm.corrected_actuator(state, centers[sensors], moments[sensors])
-        rc = pos - state.position_m
-        ra = pos - c
-        Bc = dipole_field(rc, mc)
-        Ba = dipole_field(ra, m)
-        G = dipole_field_gradient(rc, mc) + dipole_field_gradient(ra, m)
+        # Both magnets in one pass of the kernels (rows [0, n) the capsule, [n, 2n) the
+        # actuator): the same values as two calls, for half the per-call overhead.
+        rs = np.empty((2 * n, 3))
+        np.subtract(pos, state.position_m, out=rs[:n])
+        np.subtract(pos, c, out=rs[n:])
+        ms = np.empty((2 * n, 3))
+        ms[:n] = mc
+        ms[n:] = m
+        rc = rs[:n]
+        ra = rs[n:]
+        B2 = dipole_field(rs, ms)
+        G2 = dipole_field_gradient(rs, ms)
+        Bc = B2[:n]
+        Ba = B2[n:]
+        G = G2[:n] + G2[n:]
         Bh = Bc + Ba
         r = (B_T[sensors] - model.background_T[sensors]) - Bh
-        H = np.zeros((sensors.size, 3, 12))
-        H[:, 0, 0:3] = Bh
-        H[:, 1, 3:6] = Bh
-        H[:, 2, 6:9] = Bh
-        H[:, :, 9:12] = G
         # The frame's own pose uncertainty, as an error of the prediction (class docstring).
         var_p = max(float(np.trace(cov[mm.SLICE_POSITION, mm.SLICE_POSITION])), 0.0) / 3.0
         var_u = max(float(np.trace(cov[mm.SLICE_CHART, mm.SLICE_CHART])), 0.0) / 2.0
@@ -268,20 +275,108 @@ class SensorCalibration:
         )
         forget = math.exp(-max(t - self._t, 0.0) / self.time_constant_s)
         self._t = t
-        self._info *= forget
-        self._vec *= forget
-        Hw = H / var[:, None, None]
-        self._info[sensors] += np.einsum("sai,saj->sij", Hw, H)
-        self._vec[sensors] += np.einsum("sai,sa->si", Hw, r)
+        self._stats *= forget
+        rows = _normal_rows(
+            np.ascontiguousarray(Bh.T),
+            np.ascontiguousarray(G.transpose(1, 2, 0)),
+            np.ascontiguousarray(r.T),
+            var,
+        )
+        if sensors.size == model.n_sensors:
+            # Every sensor (indices ascending and unique): no gather/scatter needed.
+            self._stats += rows
+        else:
+            self._stats[:, sensors] += rows
         self._frames += 1
         if self._frames % self.solve_every:
             return False
-        theta = np.linalg.solve(self._prior_info + self._info, self._vec[:, :, None])[:, :, 0]
+        info, vec = _expand_stats(self._stats)
+        theta = np.linalg.solve(self._prior_info + info.transpose(2, 0, 1), vec.T[:, :, None])[
+            :, :, 0
+        ]
         theta = np.clip(theta, -self._limit, self._limit)
         self.matrix = theta[:, :9].reshape(-1, 3, 3)
         self.offset_m = theta[:, 9:].copy()
         self._inverse = np.linalg.inv(np.eye(3) + self.matrix).astype(np.float64)
         return True
+
+
+_STAT_ROWS = 84
+"""Rows of the compressed calibration statistics (:func:`_normal_rows`)."""
+
+
+def _normal_rows(Bh: FloatArray, G: FloatArray, r: FloatArray, var: FloatArray) -> FloatArray:
+    """One frame's weighted normal equations of the sensor calibration, compressed.
+
+    The rows of sensor i are H_i (3 × 12: row a holds B̂ in columns 3a..3a+2 and row a of Ĝ
+    in columns 9..11), so Hᵀ H / σ² is made of 3 × 3 blocks: the three diagonal blocks of the
+    E part are the same B̂ B̂ᵀ/σ², the blocks between different rows a are zero, and the rest
+    are B̂ ⊗ Ĝ products. Only the distinct blocks are formed and accumulated (84 numbers per
+    sensor instead of 156); :func:`_expand_stats` rebuilds the full matrices. Each entry is
+    the same product, and the Ĝ–Ĝ block the same sum in the same order (a = 0, 1, 2), as in
+    the dense ``einsum("sai,saj->sij", H / σ², H)`` and ``einsum("sai,sa->si", H / σ², r)``,
+    and every entry goes through the same forgetting recurrence, so the rebuilt statistics
+    are identical to the dense ones.
+
+    Parameters
+    ----------
+    Bh : ndarray, shape (3, n)
+        Predicted field per sensor, T.
+    G : ndarray, shape (3, 3, n)
+        Predicted field gradient per sensor, ``G[a, l] = ∂B_a/∂r_l``, T/m.
+    r : ndarray, shape (3, n)
+        Reading minus prediction, T.
+    var : ndarray, shape (n,)
+        Row variance per sensor, T².
+
+    Returns
+    -------
+    ndarray, shape (84, n)
+        Rows 0–8: B̂_k B̂_l/σ² (k, l); 9–35: B̂_k Ĝ_al/σ² (a, k, l), the E–δ blocks;
+        36–62: Ĝ_ak B̂_l/σ² (a, k, l), the δ–E blocks; 63–71: Σ_a Ĝ_ak Ĝ_al/σ² (k, l);
+        72–80: B̂_k r_a/σ² (a, k); 81–83: Σ_a Ĝ_ak r_a/σ² (k).
+    """
+    n = Bh.shape[1]
+    Bw = Bh / var
+    Gw = G / var
+    out = np.empty((_STAT_ROWS, n))
+    np.multiply(Bw[:, None, :], Bh[None, :, :], out=out[0:9].reshape(3, 3, n))
+    np.multiply(Bw[None, :, None, :], G[:, None, :, :], out=out[9:36].reshape(3, 3, 3, n))
+    np.multiply(Gw[:, :, None, :], Bh[None, None, :, :], out=out[36:63].reshape(3, 3, 3, n))
+    gg = out[63:72].reshape(3, 3, n)
+    np.multiply(Gw[0, :, None, :], G[0, None, :, :], out=gg)
+    gg += Gw[1, :, None, :] * G[1, None, :, :]
+    gg += Gw[2, :, None, :] * G[2, None, :, :]
+    np.multiply(r[:, None, :], Bw[None, :, :], out=out[72:81].reshape(3, 3, n))
+    gr = out[81:84]
+    np.multiply(Gw[0], r[0], out=gr)
+    gr += Gw[1] * r[1]
+    gr += Gw[2] * r[2]
+    return out
+
+
+def _expand_stats(stats: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """The full statistics from the compressed ones (:func:`_normal_rows`).
+
+    Returns
+    -------
+    info : ndarray, shape (12, 12, S)
+        Σ Hᵀ H / σ² per sensor.
+    vec : ndarray, shape (12, S)
+        Σ Hᵀ r / σ² per sensor.
+    """
+    S = stats.shape[1]
+    info = np.zeros((12, 12, S))
+    bb = stats[0:9].reshape(3, 3, S)
+    for a in range(3):
+        info[3 * a : 3 * a + 3, 3 * a : 3 * a + 3] = bb
+    info[0:9, 9:12] = stats[9:36].reshape(9, 3, S)
+    info[9:12, 0:9] = stats[36:63].reshape(3, 3, 3, S).transpose(1, 0, 2, 3).reshape(3, 9, S)
+    info[9:12, 9:12] = stats[63:72].reshape(3, 3, S)
+    vec = np.empty((12, S))
+    vec[0:9] = stats[72:81]
+    vec[9:12] = stats[81:84]
+    return info, vec
 
 
 @dataclasses.dataclass(frozen=True)
@@ -324,6 +419,10 @@ class Tracker:
             self.config.self_calibration,
         )
         self._grid = SearchGrid.from_config(self.config)
+        self._workspace = (
+            np.asarray(self.config.workspace_min_m),
+            np.asarray(self.config.workspace_max_m),
+        )
         self._station_prior = ActuatorPrior.from_model(model)
         self._drift_rate = self._station_prior.covariance / self.config.actuator_drift_time_s
         self._heading = HeadingEstimator(
@@ -409,7 +508,8 @@ class Tracker:
             ok = mask & np.isfinite(raw).all(axis=1)
             ok &= np.abs(np.where(np.isfinite(raw), raw, 0.0)).sum(axis=1) < self.model.full_scale_T
         sensors = np.flatnonzero(ok).astype(np.intp)
-        B = self._calibration.correct(np.where(ok[:, None], raw, 0.0))
+        masked = np.where(ok[:, None], raw, 0.0)
+        B = self._calibration.correct(masked)
         self._frame = (raw, sensors)
         if sensors.size < self.config.min_sensors:
             self.last_failure = f"{sensors.size} usable sensors"
@@ -418,7 +518,7 @@ class Tracker:
         prior = self._prior_at(t)
         iterations = 0
         if self._state is not None and not self._lost:
-            fit = self._warm_fit(self._state, t, B, raw, ok, sensors, centers, moments, prior)
+            fit = self._warm_fit(self._state, t, B, masked, ok, sensors, centers, moments, prior)
             iterations += fit.result.iterations
             failure = self._check(fit, t, centers, jump=True)
             if failure is None:
@@ -504,8 +604,8 @@ class Tracker:
             return self._prior
         cov = self._prior.covariance + self._drift_rate * max(t - self._t_good, 0.0)
         if np.any(np.diag(cov) > np.diag(self._station_prior.covariance)):
-            return ActuatorPrior(self._prior.mean, self._station_prior.covariance)
-        return ActuatorPrior(self._prior.mean, cov)
+            return ActuatorPrior._trusted(self._prior.mean, self._station_prior.covariance)
+        return ActuatorPrior._trusted(self._prior.mean, cov)
 
     def _solve(
         self,
@@ -527,6 +627,7 @@ class Tracker:
             cfg.refine_capsule_moment,
             cfg.capsule_moment_sigma_rel,
             prior,
+            pose_checked=True,  # by _validate
         )
         problem.set_weights(start)
         iterations = cfg.max_iterations_cold if cold else cfg.max_iterations_warm
@@ -537,7 +638,7 @@ class Tracker:
         state: PoseState,
         t: float,
         B: FloatArray,
-        raw: FloatArray,
+        masked: FloatArray,
         ok: NDArray[np.bool_],
         sensors: IntArray,
         centers: FloatArray,
@@ -548,20 +649,39 @@ class Tracker:
         if cfg.use_subarray:
             predicted = state.position_m + self._velocity_now * (t - self._t_good)
             c, m = mm.corrected_actuator(state, centers, moments)
-            chosen = select_subarray(
-                self._model,
-                ok,
-                predicted,
-                state.moment_dir,
-                c,
-                m,
-                size=cfg.subarray_size,
-                min_count=cfg.subarray_min,
-                saturation_fraction=cfg.saturation_fraction,
-                dominance_ratio=cfg.dominance_ratio,
-                measured_T=np.where(ok[:, None], raw, 0.0),
-                capsule_moment_Am2=self.model.capsule_moment_Am2 * state.capsule_scale,
-            )
+            moment = self.model.capsule_moment_Am2 * state.capsule_scale
+            if np.isfinite(predicted).all():
+                # Everything else is checked already (the frame's inputs in _validate, the
+                # state by the last _check): skip the public function's re-validation.
+                chosen = select_checked(
+                    self._model,
+                    ok,
+                    predicted,
+                    state.moment_dir,
+                    c,
+                    m,
+                    cfg.subarray_size,
+                    cfg.subarray_min,
+                    cfg.saturation_fraction,
+                    cfg.dominance_ratio,
+                    masked,
+                    moment,
+                )
+            else:
+                chosen = select_subarray(
+                    self._model,
+                    ok,
+                    predicted,
+                    state.moment_dir,
+                    c,
+                    m,
+                    size=cfg.subarray_size,
+                    min_count=cfg.subarray_min,
+                    saturation_fraction=cfg.saturation_fraction,
+                    dominance_ratio=cfg.dominance_ratio,
+                    measured_T=masked,
+                    capsule_moment_Am2=moment,
+                )
             if chosen.size >= cfg.min_sensors:
                 sensors = chosen
         return self._solve(B, sensors, centers, moments, state, prior, cold=False)
@@ -625,8 +745,7 @@ class Tracker:
             return "non-finite fit"
         if r.chi > cfg.chi_fail:
             return f"residual χ = {r.chi:.2f} > {cfg.chi_fail}"
-        lo = np.asarray(cfg.workspace_min_m)
-        hi = np.asarray(cfg.workspace_max_m)
+        lo, hi = self._workspace
         if np.any(p < lo) or np.any(p > hi):
             return "outside the workspace"
         actuator_centre = centers.mean(axis=0) + state.actuator_offset_m
@@ -690,7 +809,7 @@ class Tracker:
         try:
             block = r.covariance[mm.SLICE_ACT_OFFSET.start : mm.INDEX_ACT_SCALE + 1]
             block = block[:, mm.SLICE_ACT_OFFSET.start : mm.INDEX_ACT_SCALE + 1]
-            self._prior = ActuatorPrior(mm.correction_vector(state), block)
+            self._prior = ActuatorPrior._trusted(mm.correction_vector(state), block)
         except ValueError:
             self._prior = self._station_prior
         if status is Status.TRACKING and r.chi <= cfg.chi_warn:

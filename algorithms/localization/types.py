@@ -392,6 +392,32 @@ class ActuatorPrior:
         object.__setattr__(self, "covariance", cov)
         object.__setattr__(self, "whitener", whitener)
 
+    @classmethod
+    def _trusted(cls, mean: FloatArray, covariance: FloatArray) -> ActuatorPrior:
+        """The same prior as ``ActuatorPrior(mean, covariance)``, built without the shape
+        checks and copies, for the tracker's per-frame hot path (internal).
+
+        The caller guarantees float arrays of shapes (7,) and (7, 7); the values are still
+        checked like the public constructor's (ValueError on non-finite entries or a
+        covariance that is not positive definite), and the arithmetic is the same.
+        """
+        if not (np.isfinite(mean).all() and np.isfinite(covariance).all()):
+            raise ValueError("mean, covariance: expected finite values")
+        mean = np.array(mean, dtype=float)
+        cov = 0.5 * (covariance + covariance.T)
+        try:
+            L = np.linalg.cholesky(cov)
+        except np.linalg.LinAlgError as exc:
+            raise ValueError("covariance: expected a positive definite matrix") from exc
+        whitener = np.linalg.inv(L)
+        for arr in (mean, cov, whitener):
+            arr.setflags(write=False)
+        prior = object.__new__(cls)
+        object.__setattr__(prior, "mean", mean)
+        object.__setattr__(prior, "covariance", cov)
+        object.__setattr__(prior, "whitener", whitener)
+        return prior
+
     @staticmethod
     def from_model(model: ArrayModel) -> ActuatorPrior:
         """The station's prior: zero correction, σ from :class:`ArrayModel`."""
