@@ -236,3 +236,41 @@ def test_dma_holds_and_crma_spins() -> None:
     assert crma.motor_target == pytest.approx(2 * math.pi * 1.5)
     with pytest.raises(ValueError, match="kind"):
         ActuationStrategy("SPIN")  # type: ignore[arg-type]
+
+
+def test_a_reversed_shaft_is_the_same_actuation_at_every_instant() -> None:
+    from algorithms.actuation_force import reversed_shaft
+
+    strategy = ActuationStrategy(kind="RRMA")
+    p_c = np.array([0.0, 0.0, 0.09])
+    center = p_c + 0.15 * np.array([math.sin(0.4), 0.0, math.cos(0.4)])
+    for t in (0.0, 0.1, 0.37, 0.8):
+        cmd = strategy.command(t, p_c, np.array([1.0, 0.0, 0.0]), None, center)
+        rev = reversed_shaft(cmd)
+        assert np.allclose(rev.spin_axis, -cmd.spin_axis)
+        # The moment at the commanded swing: cos ψ e1 + sin ψ (ω̂ × e1), recomputed from the
+        # reversed command's own fields, is the original moment.
+        e1 = rev.moment_center_dir
+        moment = math.cos(rev.swing_rad) * e1 + math.sin(rev.swing_rad) * np.cross(
+            rev.spin_axis, e1
+        )
+        assert np.allclose(moment, cmd.moment_dir, atol=1e-12)
+
+
+def test_the_shaft_turns_at_most_the_allowed_angle_and_keeps_a_valid_moment() -> None:
+    from algorithms.actuation_force import limit_shaft_turn
+
+    strategy = ActuationStrategy(kind="RRMA")
+    p_c = np.array([0.0, 0.0, 0.09])
+    center = p_c + 0.15 * np.array([math.sin(0.5), 0.0, math.cos(0.5)])
+    cmd = strategy.command(0.2, p_c, np.array([1.0, 0.0, 0.0]), None, center)
+    previous = np.array([1.0, 0.0, 0.0])  # straight-above shaft, the other way round
+    limited = limit_shaft_turn(cmd, previous, math.radians(5.0))
+    angle = math.degrees(math.acos(float(np.clip(limited.spin_axis @ previous, -1, 1))))
+    assert angle == pytest.approx(5.0, abs=1e-9)
+    assert abs(float(limited.moment_center_dir @ limited.spin_axis)) < 1e-12
+    assert abs(float(limited.moment_dir @ limited.spin_axis)) < 1e-12
+    assert np.linalg.norm(limited.moment_dir) == pytest.approx(1.0)
+    # Within the allowed angle the command passes unchanged (or merely reversed).
+    near = limit_shaft_turn(cmd, cmd.spin_axis, math.radians(1.0))
+    assert np.allclose(near.spin_axis, cmd.spin_axis) and near.motor_target == cmd.motor_target
