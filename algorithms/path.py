@@ -60,7 +60,7 @@ import numbers
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -275,6 +275,8 @@ class Path:
     """
 
     __slots__ = ("_curve", "_search", "_sigma0", "_sigma1")
+    vectorised_queries: ClassVar[bool] = True
+    """:meth:`point` and :meth:`tangent` take arrays of s (see algorithms.reference)."""
 
     def __init__(self, knots_m: ArrayLike, window: tuple[float, float] = (0.0, 1.0)) -> None:
         knots = _finite("knots_m", knots_m, (None, 3))

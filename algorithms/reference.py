@@ -48,6 +48,18 @@ class PathLike(Protocol):
     def tangent(self, s: float) -> FloatArray: ...
 
 
+@runtime_checkable
+class _VectorPath(Protocol):
+    """A path whose ``point`` and ``tangent`` also take an array of s (such as
+    :class:`algorithms.path.Path`), returning one row per value."""
+
+    vectorised_queries: bool
+
+    def point(self, s: Any) -> Any: ...
+
+    def tangent(self, s: Any) -> Any: ...
+
+
 class _CallablePath:
     """A :class:`PathLike` view of a plain ``c(s) -> (3,)``."""
 
@@ -133,6 +145,17 @@ def horizon_reference(
     s = s_now + sign * travelled / length
     # Clamp the last rounding error so the reference never passes the goal.
     s = np.clip(s, min(s_now, s_goal), max(s_now, s_goal))
+    if isinstance(curve, _VectorPath):
+        # One vectorised evaluation instead of N+1 (the MPC asks for this every step).
+        vector_path: _VectorPath = curve
+        pts: FloatArray = np.asarray(vector_path.point(s), dtype=np.float64)
+        tangents: FloatArray = np.asarray(vector_path.tangent(s), dtype=np.float64)
+        if pts.shape == (horizon + 1, 3) and tangents.shape == (horizon + 1, 3):
+            norms = np.linalg.norm(tangents, axis=1)
+            if not (np.all(np.isfinite(pts)) and np.all(norms > 0.0)):
+                raise ValueError("path.point/tangent: not finite, or a zero tangent")
+            vels: FloatArray = (sign * speed / norms)[:, None] * tangents
+            return pts, vels
     positions = np.empty((horizon + 1, 3))
     velocities = np.empty((horizon + 1, 3))
     for k, s_k in enumerate(s):

@@ -119,8 +119,13 @@ class FollowerSettings:
     """How long it must stay there."""
     settle_timeout_s: float = 10.0
     """Give up settling this long after the reference reached the goal."""
-    placement_evaluations: int = 80
-    """Force evaluations allowed per placement solve (bounds its time, ~0.15 ms each)."""
+    placement_evaluations: int = 40
+    """Force evaluations allowed per placement solve (bounds its time, ~0.1 ms each; a
+    warm-started solve takes 10–30)."""
+    placement_samples: int = 16
+    """Samples per rocking cycle in the placement's mean force: the rectangle rule is
+    spectrally exact for the periodic integrand; 16 samples are within 0.2 µN of 144 (36 are
+    within 2e-4 µN) for leans of 0–60°, far below the 0.1 mN that matters."""
     min_normal_load_N: float = 0.01
     """Lower bound of the MPC's wall load (the contact never fully unloads in the model)."""
     capsule_mass_kg: float = 0.010
@@ -335,6 +340,7 @@ class TrajectoryFollower:
                 t_s=t_s,
                 capsule_moment_dir=moment_dir,
                 moment_sign_hint=self._moment_sign,
+                samples=cfg.placement_samples,
                 vertical_free=True,
                 preferred_distance_m=cfg.distance_m,
                 max_evaluations=cfg.placement_evaluations,
