@@ -12,9 +12,9 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
-# The live simulation of the S-bend tube No.2, paced at real time x4, shown in the terminal.
+# The daemon with the simulated station on http://127.0.0.1:8000 (the UI at /).
 run: $(STAMP)
-	$(BIN)/capnav simulate --scenario tube-no2 --actuation rrma --oracle --live --pace 4
+	$(BIN)/capnav serve
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
@@ -23,7 +23,14 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(BIN)/mypy
 
-unit: $(STAMP)
+# Debian's Chromium for the browser tests (Playwright drives it; it never downloads one).
+browser:
+	@test -x /usr/bin/chromium || { \
+	  if [ "$$(id -u)" = 0 ]; then SUDO=; else SUDO=sudo; fi; \
+	  $$SUDO env DEBIAN_FRONTEND=noninteractive apt-get update -q && \
+	  $$SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium; }
+
+unit: $(STAMP) browser
 	$(BIN)/python -m pytest -q
 
 test: lint typecheck unit

@@ -195,9 +195,18 @@ class Navigator:
         Which way the lumen runs at the entry (signs the AP's forward axis before the
         localizer has a heading).
     config : NavigatorConfig, optional
+    mpc : RobustMPC, optional
+        A trajectory-following MPC built beforehand (see :meth:`prepare`), for example shared
+        by the examinations of a daemon; it must be built for ``config.strategy``'s friction
+        law (:func:`algorithms.trajectory_following.mpc_config_for`).
     """
 
-    def __init__(self, start_direction: ArrayLike, config: NavigatorConfig | None = None) -> None:
+    def __init__(
+        self,
+        start_direction: ArrayLike,
+        config: NavigatorConfig | None = None,
+        mpc: RobustMPC | None = None,
+    ) -> None:
         direction = np.asarray(start_direction, dtype=float)
         norm = float(np.linalg.norm(direction)) if direction.shape == (3,) else 0.0
         if not (math.isfinite(norm) and norm > 0.0):
@@ -218,7 +227,7 @@ class Navigator:
         self._results: list[GoalResult] = []
         self._method: WithdrawalMethod | None = None
         self._visit: _Visit | None = None
-        self._mpc: RobustMPC | None = None
+        self._mpc: RobustMPC | None = mpc
         self._forward_axis = self._start_direction.copy()
         self._pending_events: list[str] = []
         self._last_shaft: FloatArray | None = None
@@ -257,6 +266,12 @@ class Navigator:
     @property
     def current_visit(self) -> int | None:
         return None if self._visit is None else self._visit.index
+
+    def prepare(self) -> None:
+        """Build the trajectory-following MPC now (≈0.1–1 s of symbolic work), so the first
+        TF visit does not stall the control loop that steps the Navigator."""
+        if self._mpc is None:
+            self._mpc = RobustMPC(mpc_config_for(self.config.strategy))
 
     def insertion_samples(self) -> tuple[FloatArray, FloatArray]:
         """The recorded insertion: times (N,) in s and positions (N, 3) in m."""
@@ -567,8 +582,8 @@ class Navigator:
         visit = _Visit(index, goal_index, self._method, float(t_s))
         cfg = self.config
         if visit.method is WithdrawalMethod.TF:
-            if self._mpc is None:
-                self._mpc = RobustMPC(mpc_config_for(cfg.strategy))
+            self.prepare()
+            assert self._mpc is not None
             visit.follower = TrajectoryFollower(
                 self._path,
                 goal.s,
@@ -671,6 +686,7 @@ class Navigator:
         data: dict[str, Any],
         start_direction: ArrayLike,
         config: NavigatorConfig | None = None,
+        mpc: RobustMPC | None = None,
     ) -> Navigator:
         """A Navigator in the GOALS phase from a snapshot's path and goals (to resume after a
         crash: the withdrawal restarts from the goals)."""
@@ -678,7 +694,7 @@ class Navigator:
             raise NavigationError(f"restore: expected a {SNAPSHOT_SCHEMA} snapshot")
         if data.get("path") is None:
             raise NavigationError("restore: the snapshot has no path")
-        nav = cls(start_direction, config)
+        nav = cls(start_direction, config, mpc)
         try:
             nav._path = Path.from_dict(data["path"])
         except (KeyError, TypeError, ValueError) as exc:

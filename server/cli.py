@@ -6,7 +6,17 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from server.commands import bench, calibrate, evaluate, hwcheck, localize, simulate
+from server.commands import (
+    bench,
+    bench_loops,
+    calibrate,
+    evaluate,
+    hwcheck,
+    localize,
+    replay,
+    serve,
+    simulate,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -17,10 +27,13 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     simulate.register(commands)
     bench.register(commands)
+    bench_loops.register(commands)
     calibrate.register(commands)
     hwcheck.register(commands)
     localize.register(commands)
     evaluate.register(commands)
+    serve.register(commands)
+    replay.register(commands)
     return parser
 
 

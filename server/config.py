@@ -85,6 +85,108 @@ MagnetometersConfig = Annotated[
 ]
 
 
+class ServerConfig(_Strict):
+    """Where ``capnav serve`` listens, and the rates of its loops."""
+
+    host: str = "127.0.0.1"
+    """Loopback by default: exposing the daemon is a deliberate choice (deploy/daemon.md)."""
+    port: int = Field(default=8000, ge=1, le=65535)
+    control_rate_hz: float = Field(default=20.0, ge=10.0, le=50.0)
+    """Navigator steps per second (the issue asks for at least 10 Hz)."""
+    motor_rate_hz: float = Field(default=100.0, ge=20.0, le=500.0)
+    """Motor state reads and command hand-over."""
+    telemetry_rate_hz: float = Field(default=60.0, ge=1.0, le=120.0)
+    """The broadcast tick; each client gets its own chosen rate, up to this."""
+    client_queue: int = Field(default=64, ge=4, le=4096)
+    """Messages a WebSocket client may have pending; older ones are dropped."""
+    max_loop_rate_hz: float = Field(default=600.0, ge=50.0)
+    """Ceiling on any loop's rate in REAL seconds: on a simulated clock paced N x faster, a
+    500 Hz servo loop would otherwise ask for 500·N ticks per real second."""
+
+
+class TokenConfig(_Strict):
+    name: str = Field(min_length=1)
+    role: Literal["operator", "observer"]
+    token: str = Field(min_length=8)
+
+
+class AuthConfig(_Strict):
+    """Bearer tokens. None on a simulated station: the two development tokens of the README."""
+
+    tokens: tuple[TokenConfig, ...] | None = None
+    lease_s: float = Field(default=30.0, gt=0.0, le=3600.0)
+    """How long the control lease lasts without renewal, real seconds."""
+
+
+class StorageConfig(_Strict):
+    """Where examinations, the audit log and the recordings go."""
+
+    directory: Path = Path("var")
+    """Holds ``capnav.sqlite3`` and ``recordings/``."""
+    record: bool = True
+    """Write an MCAP recording per examination."""
+    flush_s: float = Field(default=0.25, gt=0.0, le=10.0)
+    """Longest time a recorded message waits in memory before it is on disk (real s)."""
+
+
+class GeometryConfig(_Strict):
+    """The station's nominal geometry (the hardware's; the simulated station has its own).
+
+    Replace these with the results of ``capnav calibrate registration`` on the station.
+    """
+
+    base_position_m: tuple[float, float, float] = (0.0, 0.48, 0.12)
+    """Robot base origin in the array frame, m."""
+    base_yaw_deg: float = -90.0
+    """Rotation of the base frame about the array z axis."""
+    magnet_offset_m: float = Field(default=0.09, gt=0.0, le=0.5)
+    """Magnet centre along the flange z axis, m."""
+    actuator_moment_Am2: float = Field(default=67.7, gt=0.0)
+    capsule_moment_Am2: float = Field(default=0.96, gt=0.0)
+    sensor_noise_uT: float = Field(default=0.5, gt=0.0)
+    """Per-axis noise used until a background capture measures it."""
+    start_direction: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    """The lumen's direction at the entry (the operator's knowledge); start_insertion may
+    override it."""
+
+
+class SafetyConfig(_Strict):
+    """The supervisor's limits and watchdogs. Every [A] here is a conservative first choice."""
+
+    patient_plane_z_m: float | None = None
+    """Top of the patient (array frame, m). None: 0.10 m on the hardware; on the simulated
+    station 10 mm above the highest point of the tube's wall."""
+    min_patient_clearance_m: float = Field(default=0.005, ge=0.0)
+    """Gap kept between the actuator sphere's surface and the patient plane."""
+    actuator_radius_m: float = Field(default=0.025, gt=0.0)
+    min_capsule_distance_m: float = Field(default=0.10, gt=0.0)
+    """Closest actuator-centre to capsule-estimate distance."""
+    max_force_N: float = Field(default=0.5, gt=0.0)
+    """Largest possible dipole force on the capsule at the commanded distance,
+    3·µ0·|m_a|·|m_c| / (2π d⁴) (the aligned-on-axis maximum)."""
+    max_speed_m_s: float = Field(default=0.05, gt=0.0, le=0.25)
+    """Actuator setpoint speed limit (the arm's own cap is 0.25 m/s)."""
+    max_accel_m_s2: float = Field(default=0.5, gt=0.0, le=2.0)
+    max_axis_rate_rad_s: float = Field(default=0.5, gt=0.0, le=1.0)
+    """How fast the actuator's shaft may turn (the UR5's own cap here is 1 rad/s)."""
+    arm_reach_m: float | None = None
+    """Flange distance from the base origin: None takes the arm's (UR5 0.85 m)."""
+    arm_min_reach_m: float | None = None
+    frame_age_s: float = Field(default=0.15, gt=0.0)
+    """Newest magnetometer frame older than this: safe stop (sensor loss)."""
+    localization_loss_s: float = Field(default=1.0, gt=0.0)
+    """Without a usable estimate while moving: hold at once, safe stop after this long."""
+    min_quality: float = Field(default=0.2, ge=0.0, le=1.0)
+    """An estimate below this quality counts as no estimate."""
+    device_stale_s: float = Field(default=0.25, gt=0.0)
+    """Arm or motor state older than this: a lost connection."""
+    max_missed_control: int = Field(default=5, ge=1)
+    """Consecutive missed control deadlines before a safe stop."""
+    jog_deadman_s: float = Field(default=0.3, gt=0.0, le=2.0)
+    """A jog not renewed within this long stops (the API asks clients to resend every
+    0.25 s)."""
+
+
 class StationConfig(_Strict):
     """The whole station. Every section is optional; the defaults are the simulated station."""
 
@@ -92,6 +194,11 @@ class StationConfig(_Strict):
     arm: ArmConfig = SimArmConfig()
     rotator: RotatorConfig = SimRotatorConfig()
     magnetometers: MagnetometersConfig = SimMagnetometersConfig()
+    server: ServerConfig = ServerConfig()
+    auth: AuthConfig = AuthConfig()
+    storage: StorageConfig = StorageConfig()
+    geometry: GeometryConfig = GeometryConfig()
+    safety: SafetyConfig = SafetyConfig()
 
     @property
     def simulated(self) -> bool:

@@ -1,0 +1,1 @@
+"""capnav daemon: station, loops, workflow, safety, API, storage, recording."""

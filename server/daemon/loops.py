@@ -1,0 +1,179 @@
+"""Deadline loops on the injected clock, with their statistics, and the newest-value mailbox.
+
+A loop wakes at ``t_k = t_0 + k·T`` on the station's clock, runs one step, and sleeps until
+the next deadline. Lateness is how long after ``t_k`` it woke; a tick *misses its deadline*
+when its step ends after ``t_k + T`` (the moment the next tick was due). When a step ends
+more than a period late, the skipped ticks are counted as missed too and the schedule jumps
+ahead rather than running a burst to catch up (the ros2_control policy): the devices want
+the newest command, not a backlog.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+from collections import deque
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+from typing import Generic, TypeVar
+
+from drivers.clock import Clock, perf_seconds
+
+log = logging.getLogger(__name__)
+
+_WINDOW = 1000
+"""Ticks kept for the lateness percentile and the measured rate."""
+
+T = TypeVar("T")
+
+
+@dataclass
+class LoopStats:
+    """What one loop did: counts since start and a window of recent lateness."""
+
+    name: str
+    nominal_rate_hz: float
+    ticks: int = 0
+    missed: int = 0
+    """Deadlines missed (a step that ended after the next tick was due, and skipped ticks)."""
+    overruns: int = 0
+    """Steps whose own run time (real seconds) exceeded the period."""
+    errors: int = 0
+    consecutive_missed: int = 0
+
+    def __post_init__(self) -> None:
+        self._lateness: deque[float] = deque(maxlen=_WINDOW)
+        self._times: deque[float] = deque(maxlen=_WINDOW)
+
+    def record(self, t_s: float, lateness_s: float) -> None:
+        self.ticks += 1
+        self._lateness.append(lateness_s)
+        self._times.append(t_s)
+
+    @property
+    def rate_hz(self) -> float:
+        """Ticks per clock second over the recent window (0 before two ticks)."""
+        if len(self._times) < 2 or self._times[-1] <= self._times[0]:
+            return 0.0
+        return (len(self._times) - 1) / (self._times[-1] - self._times[0])
+
+    def lateness_percentile_s(self, q: float) -> float:
+        """The ``q``-quantile (0..1) of the recent lateness, s (0 before any tick)."""
+        if not self._lateness:
+            return 0.0
+        ordered = sorted(self._lateness)
+        return ordered[min(len(ordered) - 1, max(0, math.ceil(q * len(ordered)) - 1))]
+
+    @property
+    def missed_fraction(self) -> float:
+        return self.missed / max(1, self.ticks + self.missed)
+
+    def as_dict(self) -> dict[str, float | int]:
+        return {
+            "rate_hz": round(self.rate_hz, 3),
+            "nominal_rate_hz": round(self.nominal_rate_hz, 3),
+            "lateness_p50_ms": round(self.lateness_percentile_s(0.5) * 1e3, 3),
+            "lateness_p99_ms": round(self.lateness_percentile_s(0.99) * 1e3, 3),
+            "ticks": self.ticks,
+            "missed": self.missed,
+            "overruns": self.overruns,
+            "errors": self.errors,
+        }
+
+
+class PeriodicLoop:
+    """Calls ``step(t)`` every ``period_s`` of clock time until cancelled.
+
+    Parameters
+    ----------
+    name : str
+    clock : Clock
+    period_s : float
+        Clock seconds between deadlines.
+    step : callable
+        ``async step(t_scheduled_s)``; an exception is counted and logged, and the loop goes
+        on (``on_error`` decides what else happens).
+    on_error : callable, optional
+        Called with the exception of a failed step.
+    on_missed : callable, optional
+        Called with the stats after a tick that missed its deadline (the safety supervisor
+        watches consecutive misses).
+    """
+
+    def __init__(
+        self,
+        name: str,
+        clock: Clock,
+        period_s: float,
+        step: Callable[[float], Awaitable[None]],
+        on_error: Callable[[BaseException], None] | None = None,
+        on_missed: Callable[[LoopStats], None] | None = None,
+    ) -> None:
+        if not (math.isfinite(period_s) and period_s > 0.0):
+            raise ValueError(f"{name}: period_s must be positive, got {period_s!r}")
+        self.name = name
+        self.clock = clock
+        self.period_s = period_s
+        self.step = step
+        self.on_error = on_error
+        self.on_missed = on_missed
+        self.stats = LoopStats(name, 1.0 / period_s)
+
+    async def run(self) -> None:
+        period = self.period_s
+        t_next = self.clock.now()
+        while True:
+            await self.clock.sleep_until(t_next)
+            now = self.clock.now()
+            self.stats.record(now, max(0.0, now - t_next))
+            started = perf_seconds()
+            try:
+                await self.step(t_next)
+            except asyncio.CancelledError:
+                raise
+            except Exception as error:  # noqa: BLE001 - a loop must survive a failed step
+                self.stats.errors += 1
+                log.warning("%s loop: step failed: %s", self.name, error)
+                if self.on_error is not None:
+                    self.on_error(error)
+            if perf_seconds() - started > period:
+                self.stats.overruns += 1
+            ended = self.clock.now()
+            deadline = t_next + period
+            if ended > deadline:
+                skipped = int((ended - deadline) // period)
+                self.stats.missed += 1 + skipped
+                self.stats.consecutive_missed += 1
+                t_next = deadline + skipped * period
+                if self.on_missed is not None:
+                    self.on_missed(self.stats)
+            else:
+                self.stats.consecutive_missed = 0
+            t_next += period
+
+
+class Mailbox(Generic[T]):
+    """A single-slot hand-over: the newest value wins; overwritten ones are counted."""
+
+    def __init__(self) -> None:
+        self._value: T | None = None
+        self._event = asyncio.Event()
+        self.dropped = 0
+        self.posted = 0
+
+    def post(self, value: T) -> None:
+        if self._value is not None:
+            self.dropped += 1
+        self._value = value
+        self.posted += 1
+        self._event.set()
+
+    async def take(self) -> T:
+        """The newest value, waiting for one; the slot is empty afterwards."""
+        while self._value is None:
+            self._event.clear()
+            await self._event.wait()
+        value = self._value
+        self._value = None
+        return value

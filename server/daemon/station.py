@@ -1,0 +1,935 @@
+"""The Station: the daemon's composition root and its loops.
+
+Built from a validated :class:`~server.config.StationConfig`, it holds the devices (from the
+registry), the actuator mapping, the localizer, the Navigator (inside the workflow), the
+safety supervisor, storage, the recorder and the telemetry hub. :meth:`Station.start` and
+:meth:`Station.stop` run in phases inside FastAPI's lifespan; on the way down the actuators
+are disabled first.
+
+Loops (all on the station's clock, each with deadline statistics, see :mod:`.loops`):
+
+- ``sensor`` — the magnetometer frames at 100 Hz, recorded raw, handed to localization with
+  the actuator's reported pose at each sensor's sample instant;
+- ``localization`` — one worker thread runs the Tracker on the newest frame (single-slot
+  mailbox: a frame it could not take in time is dropped and counted);
+- ``control`` — the Navigator at ``control_rate_hz``, in its own worker thread (an MPC solve
+  must not stall the event loop); its command goes through the safety supervisor;
+- ``robot`` — arm state and the servo stream at the arm's servo rate, the setpoint shaped to
+  the speed and acceleration limits;
+- ``motor`` — motor state and the hand-over of motor commands;
+- ``safety`` — the watchdogs;
+- ``telemetry`` — the WebSocket broadcast.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from algorithms.calibration import BackgroundResult, capture_background
+from algorithms.localization import ArrayModel, Estimate, Tracker
+from algorithms.localization.report_history import ActuatorReportHistory
+from algorithms.mpc import RobustMPC
+from algorithms.navigator import Navigator, NavigatorConfig, NavigatorStep
+from algorithms.teleop import JogCommand
+from algorithms.trajectory_following import mpc_config_for
+from drivers.clock import Clock, RealClock, perf_seconds
+from drivers.errors import DriverError
+from drivers.protocols import ArmState, DeviceState, RotatorState
+from drivers.types import MagFrame
+from server.config import StationConfig
+from server.daemon.auth import ControlLease, TokenAuth
+from server.daemon.kinematics import ActuatorMapping, ArmTarget, MotorTarget, nominal_kinematics
+from server.daemon.loops import LoopStats, Mailbox, PeriodicLoop
+from server.daemon.recorder import Recorder, log_message, pose_in_frame
+from server.daemon.safety import (
+    AxisShaper,
+    Limits,
+    SafetySupervisor,
+    SetpointShaper,
+    WatchInputs,
+)
+from server.daemon.storage import Storage
+from server.daemon.telemetry import TelemetryHub
+from server.daemon.workflow import IllegalActionError, Latch, Workflow
+from server.devices import StationDevices, build_devices
+from simulators.parameters import ArmParams, MotorParams
+
+log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+BACKGROUND_FRAMES = 50
+"""Frames of a background capture (0.5 s at 100 Hz: the mean to σ/7)."""
+_FRAME_RATE_HZ = 100.0
+"""The magnetometer array's sweep rate."""
+_RECORD_STATE_EVERY_S = 0.01
+"""Arm and motor states are recorded at 100 Hz (the servo loop runs faster)."""
+
+
+@dataclass
+class _Frame:
+    frame: MagFrame
+    centers: FloatArray
+    moments: FloatArray
+
+
+class Station:
+    """One station and everything the daemon runs on it.
+
+    Parameters
+    ----------
+    config : StationConfig
+    devices : StationDevices, optional
+        Built from ``config`` through the registry when omitted (tests and the loop
+        benchmark pass their own).
+    """
+
+    def __init__(self, config: StationConfig, devices: StationDevices | None = None) -> None:
+        self.config = config
+        self.devices = devices or build_devices(config)
+        self.clock: Clock = self.devices.clock
+        self.real_clock = RealClock()
+        sim = self.devices.sim
+        if sim is not None:
+            kinematics = sim.world.kinematics
+            arm_params = sim.world.arm_params
+            motor_params = sim.world.motor_params
+            capsule_moment = sim.scenario.physics.capsule_moment_Am2
+            actuator_moment = sim.scenario.physics.actuator_moment_Am2
+            self.start_direction = np.asarray(sim.scenario.tube.sample(0.0).tangent, float)
+            tube = sim.scenario.tube
+            top = max(
+                float(sample.point[2]) + sample.radius_m
+                for sample in (tube.sample(s) for s in np.linspace(0.0, tube.length_m, 50))
+            )
+            plane = top + 0.010
+            self.noise_T = sim.scenario.sensors.noise_uT * 1e-6
+        else:
+            geometry = config.geometry
+            kinematics = nominal_kinematics(geometry)
+            arm_params = ArmParams()
+            motor_params = MotorParams()
+            capsule_moment = geometry.capsule_moment_Am2
+            actuator_moment = geometry.actuator_moment_Am2
+            self.start_direction = np.asarray(geometry.start_direction, float)
+            plane = 0.10
+            self.noise_T = geometry.sensor_noise_uT * 1e-6
+        safety = config.safety
+        self.limits = Limits(
+            patient_plane_z_m=safety.patient_plane_z_m
+            if safety.patient_plane_z_m is not None
+            else plane,
+            arm_reach_m=safety.arm_reach_m or arm_params.reach_m,
+            arm_min_reach_m=safety.arm_min_reach_m or arm_params.min_reach_m,
+            actuator_moment_Am2=actuator_moment,
+            capsule_moment_Am2=capsule_moment,
+        )
+        self.capsule_moment_Am2 = capsule_moment
+        self.navigator_config = NavigatorConfig(
+            actuator_moment_Am2=actuator_moment, capsule_moment_Am2=capsule_moment
+        )
+        self.mapping = ActuatorMapping(kinematics, math.radians(motor_params.max_speed_dps))
+        self.supervisor = SafetySupervisor(safety, self.limits, self.clock.now())
+        self.auth = TokenAuth.from_config(config.auth, config.simulated)
+        self.lease = ControlLease(config.auth.lease_s, self.real_clock)
+        self.hub = TelemetryHub(config.server.client_queue)
+        self.workflow = Workflow()
+        self.storage: Storage | None = None
+        self.recorder: Recorder | None = None
+        self.watch = WatchInputs()
+        self.tracker: Tracker | None = None
+        self.background: BackgroundResult | None = None
+        self.estimate: Estimate | None = None
+        self.last_step: NavigatorStep | None = None
+        self.hold_reason: str | None = None
+        self.arm_state: ArmState | None = None
+        self.motor_state: RotatorState | None = None
+        self.arm_goal: ArmTarget | None = None
+        self.motor_pending: MotorTarget | None = None
+        self.stopped = True
+        """No motion commands reach the devices (before the first command, after a stop)."""
+        self.reports = ActuatorReportHistory(capacity=1024)
+        self.shaper = SetpointShaper(safety.max_speed_m_s, safety.max_accel_m_s2)
+        self.axis_shaper = AxisShaper(safety.max_axis_rate_rad_s)
+        self.frames: Mailbox[_Frame] = Mailbox()
+        self.nav_lock = asyncio.Lock()
+        self.stop_timings: dict[str, float] = {}
+        self.frames_read = 0
+        self.frames_read_at_stop = 0
+        """Frames recorded before the last safe stop's flush."""
+        self.localization_stats = LoopStats("localization", 100.0)
+        self._capture: tuple[list[MagFrame], asyncio.Future[list[MagFrame]], int] | None = None
+        self._loc_pool = ThreadPoolExecutor(1, thread_name_prefix="capnav-localize")
+        self._nav_pool = ThreadPoolExecutor(1, thread_name_prefix="capnav-navigator")
+        self._tasks: list[asyncio.Task[None]] = []
+        self._mpc: RobustMPC | None = None
+        self._last_state_record = {"arm": -math.inf, "motor": -math.inf}
+        self._recording_parts = 0
+        self.loops = self._make_loops()
+
+    # ------------------------------------------------------------------ composition
+    def _make_loops(self) -> dict[str, PeriodicLoop]:
+        server = self.config.server
+        pace = getattr(self.clock, "pace", None) or 1.0
+
+        def period(rate_hz: float) -> float:
+            # A loop never asks for more than max_loop_rate_hz ticks per REAL second.
+            return max(1.0 / rate_hz, pace / server.max_loop_rate_hz)
+
+        servo_rate = self.devices.arm.servo_rate_hz
+        return {
+            # Not capped: every frame is read (and recorded) whatever the pace.
+            "sensor": PeriodicLoop("sensor", self.clock, 1.0 / _FRAME_RATE_HZ, self._sensor_step),
+            "control": PeriodicLoop(
+                "control", self.clock, period(server.control_rate_hz), self._control_step
+            ),
+            "robot": PeriodicLoop("robot", self.clock, period(servo_rate), self._robot_step),
+            "motor": PeriodicLoop(
+                "motor", self.clock, period(server.motor_rate_hz), self._motor_step
+            ),
+            "safety": PeriodicLoop("safety", self.clock, period(50.0), self._safety_step),
+            "telemetry": PeriodicLoop(
+                "telemetry", self.clock, period(server.telemetry_rate_hz), self._telemetry_step
+            ),
+        }
+
+    async def start(self) -> None:
+        """Phases: storage, devices (connect, enable), state, loops."""
+        directory = self.config.storage.directory
+        self.storage = Storage(directory / "capnav.sqlite3")
+        for name, device in self._device_items():
+            try:
+                await device.connect()
+                await device.enable()
+            except DriverError as error:
+                self._latch("fault", f"{name}: {error}")
+        await self._read_devices_once()
+        # Trajectory following's MPC takes ~1 s to build and holds the GIL while it does:
+        # built here, before the loops run, rather than in the first TF visit, where it
+        # would stall the sensor loop past its watchdog; every examination's Navigator
+        # shares it.
+        self._mpc = await asyncio.get_running_loop().run_in_executor(
+            self._nav_pool, lambda: RobustMPC(mpc_config_for(self.navigator_config.strategy))
+        )
+        self._restore()
+        loop = asyncio.get_running_loop()
+        for name, periodic in self.loops.items():
+            self._tasks.append(loop.create_task(periodic.run(), name=f"capnav-{name}"))
+        self._tasks.append(loop.create_task(self._localization_task(), name="capnav-localize"))
+        log.info("station started")
+
+    async def stop(self) -> None:
+        """Actuators disabled first, then the loops, the sensors, the recorder and storage."""
+        self.stopped = True
+        for name, device in (("rotator", self.devices.rotator), ("arm", self.devices.arm)):
+            with contextlib.suppress(DriverError):
+                if device.state is not DeviceState.DISCONNECTED:
+                    await device.disable()
+            log.info("%s disabled", name)
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        self._tasks.clear()
+        self._loc_pool.shutdown(wait=True)
+        self._nav_pool.shutdown(wait=True)
+        for _, device in self._device_items():
+            await device.disconnect()
+        if self.devices.sim is not None:
+            await self.devices.sim.stop()
+        if self.recorder is not None:
+            self.recorder.close()
+            self.recorder = None
+        if self.storage is not None:
+            self.storage.close()
+            self.storage = None
+
+    def _device_items(self) -> list[tuple[str, Any]]:
+        d = self.devices
+        return [("magnetometers", d.magnetometers), ("arm", d.arm), ("rotator", d.rotator)]
+
+    async def _read_devices_once(self) -> None:
+        try:
+            self.arm_state = await self.devices.arm.read_state()
+            self.watch.arm_state_t_s = self.arm_state.t_s
+        except DriverError as error:
+            self.watch.arm_error = str(error)
+        try:
+            self.motor_state = await self.devices.rotator.read_state()
+            self.watch.motor_state_t_s = self.motor_state.t_s
+        except DriverError as error:
+            self.watch.motor_error = str(error)
+        self.supervisor.start_t_s = self.clock.now()
+
+    def _restore(self) -> None:
+        """A stored background, and an examination the daemon stopped under."""
+        assert self.storage is not None
+        stored = self.storage.latest_calibration("background")
+        if stored is not None:
+            self._use_background(
+                np.asarray(stored["background_T"], float), float(stored["noise_T"])
+            )
+        interrupted = self.storage.interrupted()
+        if interrupted is None:
+            return
+        snapshot = interrupted["snapshot"]
+        if snapshot is None or snapshot.get("path") is None:
+            # Nothing to resume from: the insertion was not finished.
+            self.storage.end_examination(interrupted["id"], "interrupted")
+            return
+        try:
+            navigator = Navigator.restore(
+                snapshot, interrupted["start_direction"], self.navigator_config, self._mpc
+            )
+        except ValueError as error:
+            log.warning("examination %s cannot be resumed: %s", interrupted["id"], error)
+            self.storage.end_examination(interrupted["id"], "interrupted")
+            return
+        self.workflow.navigator = navigator
+        self.workflow.examination_id = interrupted["id"]
+        self.workflow.load_goals(self.storage.goals(interrupted["id"]))
+        self.workflow._push_goals()
+        self._open_recorder(interrupted["id"])
+        self.event("resumed", f"examination {interrupted['id']} resumed from its path and goals")
+
+    # ------------------------------------------------------------------ recording
+    def _open_recorder(self, examination_id: int) -> None:
+        if not self.config.storage.record or self.storage is None:
+            return
+        if self.recorder is not None:
+            self.recorder.close()
+        existing = self.storage.recording_path(examination_id)
+        parts = existing.split(",") if existing else []
+        name = f"exam-{examination_id:04d}" + (f".{len(parts)}" if parts else "") + ".mcap"
+        path = self.config.storage.directory / "recordings" / name
+        sensors = self.devices.magnetometers.sensor_positions_m
+        self.recorder = Recorder(
+            path,
+            self.clock,
+            self.config.storage.flush_s,
+            metadata={
+                "examination_id": str(examination_id),
+                "sensor_positions_m": str(np.asarray(sensors).tolist()),
+                "background_T": str(
+                    None if self.background is None else self.background.background_T.tolist()
+                ),
+                "noise_T": str(self.noise_T),
+                "capsule_moment_Am2": str(self.capsule_moment_Am2),
+                "start_direction": str(self.start_direction.tolist()),
+            },
+        )
+        self.storage.set_recording(examination_id, ",".join([*parts, str(path)]))
+
+    def record(self, topic: str, data: Any, t_s: float | None = None) -> None:
+        if self.recorder is not None:
+            self.recorder.write(topic, data, t_s)
+
+    def event(self, name: str, message: str, level: int = 2, **extra: Any) -> None:
+        """A workflow event: recorded, broadcast, logged."""
+        t = self.clock.now()
+        self.record("/workflow/event", log_message(t, f"{name}: {message}", level), t)
+        self.hub.broadcast({"type": "event", "event": name, "message": message, "t_s": t, **extra})
+        log.info("%s: %s", name, message)
+
+    # ------------------------------------------------------------------ loops
+    async def _sensor_step(self, t_s: float) -> None:
+        period = self.loops["sensor"].period_s
+        try:
+            frame = await self.devices.magnetometers.read_frame()
+            self._sensor_frame(frame)
+            # Behind (after a stall)? Take the queued frames now, all recorded, so the
+            # localizer gets the newest and the loop does not stay a backlog behind.
+            while self.clock.now() - frame.t_s > 4.0 * period:
+                frame = await self.devices.magnetometers.read_frame()
+                self._sensor_frame(frame)
+        except DriverError as error:
+            self.watch.sensor_error = str(error)
+            raise
+        self.watch.sensor_error = None
+
+    def _sensor_frame(self, frame: MagFrame) -> None:
+        self.watch.last_frame_t_s = frame.t_s
+        if self.recorder is not None:
+            self.frames_read += 1
+        self.record(
+            "/mag/raw",
+            {
+                "t_s": frame.t_s,
+                "sample_t_s": frame.sample_t_s,
+                "B_T": frame.B_T,
+                "flags": frame.flags,
+            },
+            frame.t_s,
+        )
+        if self._capture is not None:
+            collected, future, wanted = self._capture
+            collected.append(frame)
+            if len(collected) >= wanted and not future.done():
+                future.set_result(collected)
+        if self.tracker is not None:
+            try:
+                centers, moments = self.reports.at(frame.sample_t_s)
+            except ValueError:
+                return  # no actuator report yet
+            self.frames.post(_Frame(frame, centers, moments))
+
+    async def _localization_task(self) -> None:
+        loop = asyncio.get_running_loop()
+        stats = self.localization_stats
+        while True:
+            item = await self.frames.take()
+            tracker = self.tracker
+            if tracker is None:
+                continue
+            frame = item.frame
+            started = perf_seconds()
+            try:
+                estimate = await loop.run_in_executor(
+                    self._loc_pool,
+                    tracker.update,
+                    frame.t_s,
+                    frame.B_T,
+                    frame.usable,
+                    item.centers,
+                    item.moments,
+                )
+            except ValueError as error:
+                stats.errors += 1
+                log.warning("localization: %s", error)
+                continue
+            now = self.clock.now()
+            stats.record(now, max(0.0, now - frame.t_s))
+            stats.missed = self.frames.dropped
+            if perf_seconds() - started > 0.01:
+                stats.overruns += 1
+            self.estimate = estimate
+            if estimate.status.has_estimate and estimate.quality >= self.config.safety.min_quality:
+                self.watch.last_good_estimate_t_s = estimate.t_s
+            self.record("/capsule/estimate", _estimate_dict(estimate), estimate.t_s)
+            if estimate.status.has_estimate:
+                self.record(
+                    "/capsule/pose",
+                    pose_in_frame(estimate.t_s, estimate.position_m, estimate.heading),
+                    estimate.t_s,
+                )
+
+    def _usable_estimate(self) -> Estimate | None:
+        est = self.estimate
+        if est is None or not est.status.has_estimate:
+            return None
+        if est.quality < self.config.safety.min_quality:
+            return None
+        return est
+
+    async def _control_step(self, t_s: float) -> None:
+        nav = self.workflow.navigator
+        if nav is None or self.workflow.latch is not None:
+            return
+        estimate = self._usable_estimate()
+        if self.hold_reason is not None and self.hold_reason.startswith("watchdog"):
+            estimate = None
+        center = None
+        if self.arm_state is not None and self.motor_state is not None:
+            center = self.mapping.pose(
+                self.arm_state.tcp_position_base_m,
+                self.arm_state.tcp_rotation_base,
+                self.motor_state.angle_rad,
+            ).center_m
+        loop = asyncio.get_running_loop()
+        now = self.clock.now()
+        async with self.nav_lock:
+            if self.workflow.latch is not None or self.workflow.navigator is not nav:
+                return
+            step = await loop.run_in_executor(self._nav_pool, nav.step, now, estimate, center)
+        self.last_step = step
+        for name in step.events:
+            await self._navigator_event(name)
+        command = step.command
+        if command is None or self.workflow.latch is not None:
+            return
+        reference = self.arm_state.tcp_rotation_base if self.arm_state is not None else None
+        sign = self.mapping.shaft_sign(command, None if reference is None else reference[:, 2])
+        try:
+            target = self.mapping.arm_target(
+                command.center_m, sign * np.asarray(command.spin_axis, float), reference
+            )
+        except ValueError as error:
+            self._reject(step, f"no flange pose for the command: {error}")
+            return
+        capsule = estimate.position_m if estimate is not None else None
+        reason = self.supervisor.check_target(target.center_m, target.position_base_m, capsule)
+        if reason is not None:
+            self._reject(step, reason)
+            return
+        if self.hold_reason is not None and self.hold_reason.startswith("safety"):
+            self.hold_reason = None
+        encoder = self.motor_state.angle_rad if self.motor_state is not None else 0.0
+        try:
+            motor = self.mapping.motor_target(command, target.rotation_base, encoder, sign)
+        except ValueError as error:
+            self._reject(step, f"no motor angle for the command: {error}")
+            return
+        self.arm_goal = target
+        self.motor_pending = motor
+        self.stopped = False
+        self.record(
+            "/actuator/command",
+            {
+                "t_s": now,
+                "mode": step.mode,
+                "center_m": command.center_m,
+                "spin_axis": command.spin_axis,
+                "motor_mode": motor.mode,
+                "motor_target": motor.value,
+                "rejected": None,
+            },
+            now,
+        )
+
+    def _reject(self, step: NavigatorStep, reason: str) -> None:
+        self.hold_reason = f"safety: {reason}"
+        command = step.command
+        self.record(
+            "/actuator/command",
+            {
+                "t_s": step.t_s,
+                "mode": step.mode,
+                "center_m": None if command is None else command.center_m,
+                "spin_axis": None if command is None else command.spin_axis,
+                "motor_mode": None,
+                "motor_target": None,
+                "rejected": reason,
+            },
+            step.t_s,
+        )
+
+    async def _navigator_event(self, name: str) -> None:
+        self.event("navigator", name, visit=self.workflow.navigator and self.last_visit())
+        self._save()
+        if name == "withdrawal-complete":
+            self.arm_goal = None
+            if self.storage is not None and self.workflow.examination_id is not None:
+                self.storage.end_examination(self.workflow.examination_id, "running")
+
+    def last_visit(self) -> int | None:
+        nav = self.workflow.navigator
+        return None if nav is None else nav.current_visit
+
+    async def _robot_step(self, t_s: float) -> None:
+        arm = self.devices.arm
+        if self.devices.sim is not None:
+            # The simulated devices stamp their state with the clock's now, but their world
+            # advances in 10 ms steps: bring it to now first, so the reported pose is the
+            # pose at its time stamp (a real arm's state is).
+            self.devices.sim.advance(self.clock.now())
+        try:
+            state = await arm.read_state()
+        except DriverError as error:
+            self.watch.arm_error = str(error)
+            raise
+        self.arm_state = state
+        self.watch.arm_state_t_s = state.t_s
+        self.watch.arm_protective_stop = state.protective_stop
+        if arm.state is DeviceState.FAULT:
+            self.watch.arm_error = arm.fault_reason or "arm in FAULT"
+        if state.t_s - self._last_state_record["arm"] >= _RECORD_STATE_EVERY_S:
+            self._last_state_record["arm"] = state.t_s
+            self.record(
+                "/arm/state",
+                {
+                    "t_s": state.t_s,
+                    "tcp_position_base_m": state.tcp_position_base_m,
+                    "tcp_rotation_base": state.tcp_rotation_base,
+                    "protective_stop": state.protective_stop,
+                    "robot_mode": state.robot_mode,
+                    "safety_mode": state.safety_mode,
+                },
+                state.t_s,
+            )
+        motor = self.motor_state
+        if motor is not None:
+            angle = motor.angle_rad + motor.speed_rad_s * max(0.0, state.t_s - motor.t_s)
+            pose = self.mapping.pose(state.tcp_position_base_m, state.tcp_rotation_base, angle)
+            try:
+                self.reports.add(state.t_s, pose.center_m, pose.moment_Am2)
+            except ValueError:
+                pass  # a report at the same instant as the last
+            else:
+                self.record(
+                    "/actuator/report",
+                    {"t_s": state.t_s, "center_m": pose.center_m, "moment_Am2": pose.moment_Am2},
+                    state.t_s,
+                )
+        goal = self.arm_goal
+        halted = self.stopped or self.workflow.latch is not None
+        if halted or goal is None or arm.state is not DeviceState.ENABLED:
+            if motor is not None:
+                pose = self.mapping.pose(
+                    state.tcp_position_base_m, state.tcp_rotation_base, motor.angle_rad
+                )
+                self.shaper.reset(pose.center_m)
+                self.axis_shaper.reset(pose.spin_axis)
+            return
+        # The speed and acceleration limits act on the magnet centre (what moves over the
+        # patient), the turn rate on the shaft; the flange pose follows from both.
+        dt = self.loops["robot"].period_s
+        center = self.shaper.step(goal.center_m, dt)
+        axis = self.axis_shaper.step(goal.spin_axis, dt)
+        flange = self.mapping.arm_target(center, axis, state.tcp_rotation_base)
+        await arm.servo_l(flange.position_base_m, flange.rotation_base)
+
+    async def _motor_step(self, t_s: float) -> None:
+        rotator = self.devices.rotator
+        try:
+            state = await rotator.read_state()
+        except DriverError as error:
+            self.watch.motor_error = str(error)
+            raise
+        self.motor_state = state
+        self.watch.motor_state_t_s = state.t_s
+        self.watch.motor_errors = tuple(state.errors)
+        if rotator.state is DeviceState.FAULT:
+            self.watch.motor_error = rotator.fault_reason or "motor in FAULT"
+        if state.t_s - self._last_state_record["motor"] >= _RECORD_STATE_EVERY_S:
+            self._last_state_record["motor"] = state.t_s
+            self.record(
+                "/motor/state",
+                {
+                    "t_s": state.t_s,
+                    "angle_rad": state.angle_rad,
+                    "speed_rad_s": state.speed_rad_s,
+                    "temperature_c": state.temperature_c,
+                    "error_flags": state.error_flags,
+                    "errors": list(state.errors),
+                },
+                state.t_s,
+            )
+        pending = self.motor_pending
+        if pending is None or self.stopped or self.workflow.latch is not None:
+            return
+        self.motor_pending = None
+        if pending.mode == "speed":
+            await rotator.command_speed(pending.value)
+        else:
+            await rotator.command_position(pending.value, pending.max_speed_rad_s)
+
+    async def _safety_step(self, t_s: float) -> None:
+        self.watch.control_consecutive_missed = self.loops["control"].stats.consecutive_missed
+        if self.workflow.latch is not None:
+            return
+        moving = self.workflow.moving
+        if moving and self.watch.moving_since_t_s is None:
+            self.watch.moving_since_t_s = self.clock.now()
+        elif not moving:
+            self.watch.moving_since_t_s = None
+        verdict = self.supervisor.watch(self.clock.now(), self.watch, moving)
+        if verdict.level == "stop":
+            await self.safe_stop("fault", verdict.reason)
+        elif verdict.level == "hold":
+            self.hold_reason = f"watchdog: {verdict.reason}"
+        elif self.hold_reason is not None and self.hold_reason.startswith("watchdog"):
+            self.hold_reason = None
+
+    async def _telemetry_step(self, t_s: float) -> None:
+        due = self.hub.due(self.real_clock.now())
+        if not due:
+            return
+        message = {"type": "telemetry", **self.telemetry()}
+        for client in due:
+            client.offer(message)
+
+    # ------------------------------------------------------------------ safety actions
+    async def safe_stop(self, kind: str, reason: str) -> None:
+        """Stop the motor and the arm now, latch ``kind`` ("fault"/"estop") with ``reason``."""
+        t0 = perf_seconds()
+        self.stopped = True
+        self.arm_goal = None
+        self.motor_pending = None
+        self._latch(kind, reason)
+        results = await asyncio.gather(
+            self._stop_device("rotator", self.devices.rotator.stop),
+            self._stop_device("arm", self.devices.arm.stop),
+        )
+        self.stop_timings = {"motor_stop_s": results[0] - t0, "arm_stop_s": results[1] - t0}
+        self.mapping.forget_turn()
+        nav = self.workflow.navigator
+        if nav is not None and nav.phase.value in ("insertion", "withdrawal") and not nav.paused:
+            nav.pause(self.clock.now())
+        self.event(kind, reason, level=4)
+        self._save()
+        self.frames_read_at_stop = self.frames_read
+        if self.recorder is not None:
+            # Everything up to the stop is on the disk before anyone looks.
+            await asyncio.get_running_loop().run_in_executor(None, self.recorder.flush)
+
+    async def _stop_device(self, name: str, stop: Any) -> float:
+        try:
+            await stop()
+        except DriverError as error:
+            log.warning("%s stop failed: %s", name, error)
+        return perf_seconds()
+
+    def _latch(self, kind: str, reason: str) -> None:
+        current = self.workflow.latch
+        if current is not None and not (kind == "estop" and current.kind == "fault"):
+            return
+        self.workflow.latch = Latch(kind, reason, self.clock.now())
+
+    async def acknowledge(self) -> None:
+        """Clear a latch once every device is healthy again (re-enabling them)."""
+        problems = []
+        for name, device in self._device_items():
+            try:
+                if device.state is DeviceState.DISCONNECTED:
+                    await device.connect()
+                if device.state is not DeviceState.ENABLED:
+                    await device.disable()
+                    await device.enable()
+            except DriverError as error:
+                problems.append(f"{name}: {error}")
+        if problems:
+            raise IllegalActionError("cannot acknowledge: " + "; ".join(problems))
+        self.watch = WatchInputs(
+            last_frame_t_s=self.watch.last_frame_t_s,
+            last_good_estimate_t_s=self.watch.last_good_estimate_t_s,
+        )
+        await self._read_devices_once()
+        frame_age = self.clock.now() - (self.watch.last_frame_t_s or -math.inf)
+        for name, device in self._device_items():
+            if device.state is DeviceState.FAULT:
+                problems.append(f"{name}: {device.fault_reason}")
+        if self.watch.arm_error or self.watch.motor_error:
+            problems.append(str(self.watch.arm_error or self.watch.motor_error))
+        if self.arm_state is not None and self.arm_state.protective_stop:
+            problems.append("the arm is still in protective stop")
+        if self.motor_state is not None and self.motor_state.errors:
+            problems.append(f"the motor reports {', '.join(self.motor_state.errors)}")
+        if frame_age > self.config.safety.frame_age_s:
+            problems.append(f"magnetometers: no frame for {frame_age:.2f} s")
+        if problems:
+            raise IllegalActionError("cannot acknowledge: " + "; ".join(problems))
+        self.supervisor.start_t_s = self.clock.now()
+        self.watch.last_good_estimate_t_s = self.clock.now()
+        self.workflow.latch = None
+        self.hold_reason = None
+        self.event("acknowledged", "fault cleared; the station holds until commanded")
+
+    # ------------------------------------------------------------------ calibration
+    async def calibrate(self, frames: int = BACKGROUND_FRAMES) -> dict[str, Any]:
+        """Capture the background and build the localizer.
+
+        On the simulated station the array is read with both magnets absent, as the operator
+        does on the real one before the capsule is placed and with the actuator parked away;
+        on the hardware the live frames are used, so the magnets must be away.
+        """
+        sim = self.devices.sim
+        if sim is not None:
+            sensors = sim.world.sensors
+            n = sensors.n_sensors
+            swept = [
+                sensors.measure(0.0, np.zeros(n), None, None, None, None, None)
+                for _ in range(frames)
+            ]
+        else:
+            loop = asyncio.get_running_loop()
+            future: asyncio.Future[list[MagFrame]] = loop.create_future()
+            self._capture = ([], future, frames)
+            try:
+                swept = await asyncio.wait_for(future, timeout=10.0)
+            finally:
+                self._capture = None
+        B = np.stack([f.B_T for f in swept])
+        usable = np.stack([f.usable for f in swept])
+        result = capture_background(B, usable)
+        noise = result.residual_T if math.isfinite(result.residual_T) else self.noise_T
+        self._use_background(result.background_T, noise)
+        self.background = result
+        if self.storage is not None:
+            self.storage.save_calibration(
+                "background", {"background_T": result.background_T, "noise_T": noise}
+            )
+        return {
+            "healthy": int(result.healthy.sum()),
+            "sensors": int(result.healthy.size),
+            "noise_T": noise,
+            "dead": np.flatnonzero(result.dead).tolist(),
+        }
+
+    def _use_background(self, background_T: FloatArray, noise_T: float) -> None:
+        model = ArrayModel(
+            sensor_positions_m=self.devices.magnetometers.sensor_positions_m,
+            background_T=background_T,
+            noise_T=noise_T,
+            capsule_moment_Am2=self.capsule_moment_Am2,
+        )
+        self.tracker = Tracker(model)
+        self.tracker.hint_direction(self.start_direction)
+        self.workflow.calibrated = True
+
+    # ------------------------------------------------------------------ workflow glue
+    def new_examination(self, start_direction: FloatArray) -> Navigator:
+        assert self.storage is not None
+        navigator = Navigator(start_direction, self.navigator_config, self._mpc)
+        exam_id = self.storage.create_examination([float(x) for x in start_direction])
+        self.workflow.navigator = navigator
+        self.workflow.examination_id = exam_id
+        self.workflow.goal_entries = []
+        self.workflow.visit_goal_ids = []
+        self._open_recorder(exam_id)
+        if self.tracker is not None:
+            self.tracker.hint_direction(start_direction)
+        return navigator
+
+    def submit_jog(self, direction: str, speed_m_s: float, duration_s: float) -> bool:
+        nav = self.workflow.navigator
+        if nav is None:
+            raise IllegalActionError("jog: no examination")
+        cmd = JogCommand(
+            direction,
+            speed_m_s,
+            min(duration_s, self.config.safety.jog_deadman_s),
+            self.clock.now(),
+        )
+        return nav.submit_jog(cmd)
+
+    def _save(self) -> None:
+        """Persist the Navigator's snapshot, path, goals and results."""
+        nav = self.workflow.navigator
+        exam = self.workflow.examination_id
+        if nav is None or exam is None or self.storage is None:
+            return
+        self.storage.save_snapshot(exam, nav.snapshot())
+        if nav.path is not None:
+            self.storage.save_path(exam, nav.path.to_dict(), nav.path.length_m)
+        self.storage.save_goals(exam, self.workflow.goals_view())
+        self.storage.save_results(exam, self.workflow.results_view())
+
+    # ------------------------------------------------------------------ views
+    def loop_stats(self) -> dict[str, dict[str, float | int]]:
+        out = {name: periodic.stats.as_dict() for name, periodic in self.loops.items()}
+        out["localization"] = self.localization_stats.as_dict()
+        return out
+
+    def devices_view(self) -> dict[str, dict[str, str]]:
+        out = {}
+        for name, device in self._device_items():
+            out[name] = {"state": device.state.value, "detail": device.fault_reason or ""}
+        return out
+
+    def actuator_view(self) -> dict[str, Any] | None:
+        if self.arm_state is None or self.motor_state is None:
+            return None
+        pose = self.mapping.pose(
+            self.arm_state.tcp_position_base_m,
+            self.arm_state.tcp_rotation_base,
+            self.motor_state.angle_rad,
+        )
+        moment = pose.moment_Am2 / max(float(np.linalg.norm(pose.moment_Am2)), 1e-12)
+        return {
+            "position_m": _listed(pose.center_m),
+            "spin_axis": _listed(pose.spin_axis),
+            "moment_dir": _listed(moment),
+            "motor_angle_rad": self.motor_state.angle_rad,
+            "motor_speed_rad_s": self.motor_state.speed_rad_s,
+        }
+
+    def status(self) -> dict[str, Any]:
+        wf = self.workflow
+        nav = wf.navigator
+        latch = wf.latch
+        return {
+            "state": wf.state,
+            "phase": wf.phase_state,
+            "paused": wf.paused,
+            "actions": wf.actions(),
+            "fault": None
+            if latch is None
+            else {"kind": latch.kind, "reason": latch.reason, "since_t_s": latch.since_t_s},
+            "hold_reason": self.hold_reason,
+            "t_s": self.clock.now(),
+            "examination_id": wf.examination_id,
+            "calibrated": wf.calibrated,
+            "method": None if nav is None or nav.method is None else nav.method.value,
+            "visit": None if nav is None else nav.current_visit,
+            "visits": [] if nav is None else list(wf.visit_goal_ids or nav.visits),
+            "mode": None if self.last_step is None else self.last_step.mode,
+            "estimate": None if self.estimate is None else _estimate_dict(self.estimate),
+            "actuator": self.actuator_view(),
+            "devices": self.devices_view(),
+            "loops": self.loop_stats(),
+            "lease": self.lease.view(),
+            "recording": None if self.recorder is None else self.recorder.path.name,
+            "clock_pace": getattr(self.clock, "pace", None),
+        }
+
+    def telemetry(self) -> dict[str, Any]:
+        step = self.last_step
+        wf = self.workflow
+        latch = wf.latch
+        return {
+            "t_s": self.clock.now(),
+            "state": wf.state,
+            "paused": wf.paused,
+            "estimate": None if self.estimate is None else _estimate_dict(self.estimate),
+            "actuator": self.actuator_view(),
+            "force_N": None
+            if step is None or step.desired_force_N is None
+            else _listed(step.desired_force_N),
+            "reference_point_m": None
+            if step is None or step.reference_point_m is None
+            else _listed(step.reference_point_m),
+            "mode": None if step is None else step.mode,
+            "loops": self.loop_stats(),
+            "devices": self.devices_view(),
+            "lease": self.lease.view(),
+            "fault": None
+            if latch is None
+            else {"kind": latch.kind, "reason": latch.reason, "since_t_s": latch.since_t_s},
+            "hold_reason": self.hold_reason,
+            "visit": None if wf.navigator is None else wf.navigator.current_visit,
+        }
+
+    def recording_file(self, examination_id: int, part: int | None) -> Path | None:
+        if self.storage is None:
+            return None
+        stored = self.storage.recording_path(examination_id)
+        if not stored:
+            return None
+        parts = stored.split(",")
+        index = len(parts) - 1 if part is None else part
+        if not 0 <= index < len(parts):
+            return None
+        if self.recorder is not None and str(self.recorder.path) == parts[index]:
+            self.recorder.flush()
+        return Path(parts[index])
+
+
+def _listed(v: Any) -> list[float] | None:
+    a = np.asarray(v, dtype=float)
+    if not np.all(np.isfinite(a)):
+        return None
+    return [float(x) for x in a]
+
+
+def _estimate_dict(est: Estimate) -> dict[str, Any]:
+    return {
+        "t_s": est.t_s,
+        "position_m": _listed(est.position_m),
+        "heading": None if est.heading is None else _listed(est.heading),
+        "moment_dir": _listed(est.moment_dir),
+        "velocity_m_s": _listed(est.velocity_m_s),
+        "residual_T": float(est.residual_T) if math.isfinite(est.residual_T) else None,
+        "quality": float(est.quality),
+        "status": str(est.status),
+        "sensors_used": est.sensors_used,
+    }

@@ -1,0 +1,108 @@
+"""``/ws?token=...``: telemetry at the client's rate, jogs, the REST operations, the e-stop.
+
+Each client has a bounded drop-oldest queue (:class:`~server.daemon.telemetry.ClientQueue`);
+one task sends from it and one reads the client's messages, so a slow reader only loses its
+own oldest messages.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+from typing import Any
+
+from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+
+from server.daemon.auth import Principal
+from server.daemon.operations import execute
+from server.daemon.station import Station
+from server.daemon.telemetry import ClientQueue
+
+router = APIRouter()
+
+_MIN_RATE_HZ, _MAX_RATE_HZ = 1.0, 60.0
+
+
+@router.websocket("/ws")
+async def websocket(ws: WebSocket) -> None:
+    station: Station = ws.app.state.station
+    principal = station.auth.principal(ws.query_params.get("token"))
+    if principal is None:
+        await ws.close(code=4401, reason="missing or unknown token")
+        return
+    await ws.accept()
+    client = station.hub.connect(principal)
+    sender = asyncio.create_task(_send(ws, client))
+    try:
+        while True:
+            text = await ws.receive_text()
+            reply = await _handle(station, principal, client, text)
+            if reply is not None:
+                client.offer(reply)
+    except WebSocketDisconnect:
+        pass
+    finally:
+        station.hub.disconnect(client)
+        sender.cancel()
+        with contextlib.suppress(asyncio.CancelledError, WebSocketDisconnect, RuntimeError):
+            await sender
+
+
+async def _send(ws: WebSocket, client: ClientQueue) -> None:
+    while True:
+        message = await client.get()
+        await ws.send_text(json.dumps(message, allow_nan=False, default=_plain))
+
+
+def _plain(value: Any) -> Any:
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    raise TypeError(type(value).__name__)
+
+
+def _error(kind: str, detail: str, ident: Any = None) -> dict[str, Any]:
+    return {"type": "result", "id": ident, "ok": False, "status": 422, "detail": detail}
+
+
+async def _handle(
+    station: Station, principal: Principal, client: ClientQueue, text: str
+) -> dict[str, Any] | None:
+    try:
+        message = json.loads(text)
+    except json.JSONDecodeError as error:
+        return _error("result", f"not JSON: {error}")
+    if not isinstance(message, dict):
+        return _error("result", "expected a JSON object")
+    kind = message.get("type")
+    ident = message.get("id")
+    if kind == "subscribe":
+        rate = message.get("rate_hz", 10)
+        if not isinstance(rate, int | float) or not _MIN_RATE_HZ <= rate <= _MAX_RATE_HZ:
+            return _error("result", f"rate_hz: expected {_MIN_RATE_HZ:g}-{_MAX_RATE_HZ:g}", ident)
+        client.rate_hz = float(rate)
+        client.next_t_s = 0.0
+        return {"type": "result", "id": ident, "ok": True, "status": 200, "detail": "", "data": {}}
+    name: Any
+    params: Any
+    if kind == "estop":
+        name, params = "estop", {}
+    elif kind == "jog":
+        name = "jog"
+        params = {k: v for k, v in message.items() if k not in ("type", "id")}
+    elif kind == "action":
+        name = message.get("action")
+        if not isinstance(name, str):
+            return _error("result", "action: expected the operation's name", ident)
+        params = message.get("params") or {}
+    else:
+        return _error("result", f"type: expected subscribe, jog, action or estop, got {kind!r}")
+    result = await execute(station, principal, name, params)
+    return {
+        "type": "result",
+        "id": ident,
+        "ok": result.ok,
+        "status": result.status,
+        "detail": result.detail,
+        "data": result.data,
+    }

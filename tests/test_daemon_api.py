@@ -1,0 +1,174 @@
+"""The REST API's rules: auth and roles, the control lease, every illegal workflow action
+(409 with the reason), malformed requests (422 with a reason, never 500), the e-stop."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import httpx
+import pytest
+
+from server.daemon.workflow import ACTIONS
+from tests.daemon.harness import OBSERVER, OPERATOR, act, config, running, until
+
+# What each state allows, written out from the issue (an independent statement of the
+# state machine: the daemon's own list must agree with it).
+ALLOWED = {
+    "idle": {"calibrate", "abort"},
+    "ready": {"calibrate", "start_insertion", "abort"},
+    "insertion": {"pause", "finish_insertion", "abort"},
+    "insertion-paused": {"resume", "finish_insertion", "abort"},
+    "estop": {"abort", "acknowledge"},
+}
+
+
+async def _check_state(client: httpx.AsyncClient, name: str) -> None:
+    status = (await client.get("/api/status", headers=OPERATOR)).json()
+    allowed = {a["action"] for a in status["actions"] if a["allowed"]}
+    assert allowed == ALLOWED[name], name
+    for entry in status["actions"]:
+        if entry["action"] in allowed:
+            continue
+        response = await act(client, entry["action"])
+        assert response.status_code == 409, (name, entry["action"], response.text)
+        assert response.json()["detail"] == entry["reason"] != ""
+
+
+@pytest.mark.asyncio
+async def test_every_illegal_action_is_refused_with_its_reason(tmp_path: Path) -> None:
+    async with running(config(tmp_path)) as (client, _station):
+        assert (await client.post("/api/lease", headers=OPERATOR)).status_code == 200
+        await _check_state(client, "idle")
+        assert (await act(client, "calibrate")).status_code == 200
+        await _check_state(client, "ready")
+        assert (await act(client, "start_insertion")).status_code == 200
+        await _check_state(client, "insertion")
+        assert (await act(client, "pause")).status_code == 200
+        assert (await client.get("/api/status", headers=OPERATOR)).json()["paused"] is True
+        await _check_state(client, "insertion-paused")
+        response = await client.post("/api/estop", headers=OPERATOR)
+        assert response.status_code == 200 and response.json()["state"] == "estop"
+        await _check_state(client, "estop")
+        assert (await act(client, "acknowledge")).status_code == 200
+        status = (await client.get("/api/status", headers=OPERATOR)).json()
+        assert status["state"] == "insertion" and status["paused"] is True
+        assert (await act(client, "abort")).status_code == 200
+        assert {a["action"] for a in ACTIONS_OF(status)} == set(ACTIONS)
+
+
+def ACTIONS_OF(status: dict[str, object]) -> list[dict[str, object]]:
+    actions = status["actions"]
+    assert isinstance(actions, list)
+    return actions
+
+
+@pytest.mark.asyncio
+async def test_auth_roles_and_the_control_lease(tmp_path: Path) -> None:
+    tokens = {
+        "tokens": [
+            {"name": "ada", "role": "operator", "token": "ada-secret-1"},
+            {"name": "bob", "role": "operator", "token": "bob-secret-2"},
+            {"name": "eve", "role": "observer", "token": "eve-secret-3"},
+        ]
+    }
+    ada = {"Authorization": "Bearer ada-secret-1"}
+    bob = {"Authorization": "Bearer bob-secret-2"}
+    eve = {"Authorization": "Bearer eve-secret-3"}
+    async with running(config(tmp_path, auth=tokens)) as (client, _station):
+        assert (await client.get("/api/health")).json() == {"ok": True}
+        assert (await client.get("/api/status")).status_code == 401
+        bad = {"Authorization": "Bearer capnav-operator"}  # dev tokens are off with [auth]
+        assert (await client.get("/api/status", headers=bad)).status_code == 401
+        assert (await client.get("/api/whoami", headers=eve)).json() == {
+            "name": "eve",
+            "role": "observer",
+        }
+        # Observers watch, never command; they may press the e-stop.
+        assert (await client.post("/api/lease", headers=eve)).status_code == 403
+        r = await client.post("/api/workflow/calibrate", headers=eve)
+        assert r.status_code == 403 and "observer" in r.json()["detail"]
+        # Commands need the lease; one operator holds it, the other sees who.
+        r = await client.post("/api/workflow/calibrate", headers=ada)
+        assert r.status_code == 409 and "lease" in r.json()["detail"]
+        assert (await client.post("/api/lease", headers=ada)).json()["holder"] == "ada"
+        r = await client.post("/api/lease", headers=bob)
+        assert r.status_code == 409 and "ada" in r.json()["detail"]
+        assert (await client.get("/api/status", headers=bob)).json()["lease"]["holder"] == "ada"
+        r = await client.post("/api/workflow/calibrate", headers=bob)
+        assert r.status_code == 409 and "held by ada" in r.json()["detail"]
+        assert (await client.post("/api/workflow/calibrate", headers=ada)).status_code == 200
+        assert (await client.post("/api/estop", headers=eve)).json()["state"] == "estop"
+        assert (await client.delete("/api/lease", headers=ada)).status_code == 200
+        assert (await client.post("/api/lease", headers=bob)).json()["holder"] == "bob"
+        assert (await client.get("/api/config", headers=eve)).json()["auth"]["tokens"][0][
+            "token"
+        ] == "***"
+        # Every command was audited: who, what, the outcome.
+        audit = (await client.get("/api/audit", headers=eve)).json()["audit"]
+        seen = {(e["who"], e["what"], e["status"]) for e in audit}
+        assert ("eve", "calibrate", 403) in seen
+        assert ("bob", "calibrate", 409) in seen
+        assert ("ada", "calibrate", 200) in seen
+        assert ("eve", "estop", 200) in seen
+
+
+@pytest.mark.asyncio
+async def test_malformed_requests_get_422_with_a_reason(tmp_path: Path) -> None:
+    async with running(config(tmp_path)) as (client, _station):
+        await client.post("/api/lease", headers=OPERATOR)
+        assert (await act(client, "calibrate")).status_code == 200
+        # State "ready": calibrate and start_insertion are allowed, so their bodies are judged.
+        cases = [
+            ("POST", "/api/workflow/calibrate", b"{not json", "json"),
+            ("POST", "/api/workflow/calibrate", b"[1, 2]", "dict"),
+            ("POST", "/api/workflow/calibrate", b'{"frames": "many"}', "frames"),
+            ("POST", "/api/workflow/calibrate", b'{"frames": 3}', "frames"),
+            ("POST", "/api/workflow/calibrate", b'{"colour": "red"}', "colour"),
+            ("POST", "/api/workflow/start_insertion", b'{"start_direction": [0, 0, 0]}', "dir"),
+            ("POST", "/api/workflow/start_insertion", b'{"start_direction": [1, 2]}', "dir"),
+            ("PATCH", "/api/goals/abc", b'{"name": "x"}', "goal_id"),
+            ("GET", "/api/audit?limit=0", b"", "limit"),
+            ("GET", "/api/examinations/x", b"", "examination_id"),
+        ]
+        for method, url, body, word in cases:
+            r = await client.request(
+                method, url, content=body, headers={**OPERATOR, "content-type": "application/json"}
+            )
+            assert r.status_code == 422, (url, body, r.text)
+            detail = r.json()["detail"]
+            assert isinstance(detail, str) and detail, (url, body)
+            if word == "dir":
+                assert "start_direction" in detail
+            else:
+                assert word in detail.lower() or word == "json", (url, body, detail)
+        r = await client.post("/api/workflow/teleport", headers=OPERATOR)
+        assert r.status_code == 404 and "known" in r.json()["detail"]
+
+
+@pytest.mark.asyncio
+async def test_estop_stops_the_motor_and_the_arm_at_once(tmp_path: Path) -> None:
+    async with running(config(tmp_path)) as (client, station):
+        await client.post("/api/lease", headers=OPERATOR)
+        await act(client, "calibrate")
+        await act(client, "start_insertion")
+        sim = station.devices.sim
+        assert sim is not None
+        await until(
+            lambda: station.arm_goal is not None or station.workflow.latch is not None,
+            10.0,
+            "a first actuator command",
+        )
+        assert station.workflow.latch is None, station.workflow.latch
+        r = await client.post("/api/estop", headers=OBSERVER)
+        assert r.status_code == 200 and r.json()["state"] == "estop"
+        # The motor got its stop (RMD 0x81: decelerate and hold), the arm its stopL
+        # (target dropped), before the request returned.
+        assert sim.world.motor.mode == "stopped"
+        assert sim.world.arm.target_position_base is None
+        assert station.stopped and station.arm_goal is None and station.motor_pending is None
+        # Latched: nothing moves until acknowledged, whatever the loops do meanwhile.
+        ticks = station.loops["control"].stats.ticks
+        await until(lambda: station.loops["control"].stats.ticks > ticks + 5, 5.0, "ticks")
+        assert station.workflow.state == "estop"
+        assert sim.world.arm.target_position_base is None
+        assert sim.world.motor.mode == "stopped"

@@ -1,0 +1,128 @@
+"""Storage and recording: SQLite in WAL mode survives a crash, and an interrupted examination
+resumes from its path and goals; an MCAP file whose writer never finished is readable; the
+loop scheduler's accounting; the bounded client queue."""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from server.daemon.auth import Principal
+from server.daemon.loops import Mailbox, PeriodicLoop
+from server.daemon.recorder import Recorder, read_recording
+from server.daemon.storage import Storage
+from server.daemon.telemetry import ClientQueue
+from simulators.clock import SimClock
+from tests.daemon.harness import OPERATOR, act, config, running, until
+
+
+@pytest.mark.asyncio
+async def test_an_examination_interrupted_by_a_crash_resumes_from_path_and_goals(
+    tmp_path: Path,
+) -> None:
+    cfg = config(tmp_path)
+    async with running(cfg) as (client, station):
+        await client.post("/api/lease", headers=OPERATOR)
+        await act(client, "calibrate")
+        exam = (await act(client, "start_insertion")).json()["examination_id"]
+        t0 = station.clock.now()
+        await until(lambda: station.clock.now() - t0 > 3.0, 20.0, "3 s of insertion")
+        assert (await act(client, "finish_insertion")).status_code == 200
+        response = await act(client, "generate_path")
+        assert response.status_code == 200, response.text
+        for s, name in ((0.3, "a"), (0.8, "b")):
+            r = await client.post("/api/goals", json={"s": s, "name": name}, headers=OPERATOR)
+            assert r.status_code == 200
+        goals_before = (await client.get("/api/goals", headers=OPERATOR)).json()["goals"]
+        path_before = (await client.get("/api/path", headers=OPERATOR)).json()
+        recording = station.recorder.path if station.recorder else None
+        assert recording is not None
+        # The crash: a second daemon opens the same storage while the first never shut down
+        # (its database connection still open, its recording never finished).
+        async with running(cfg) as (client2, _station2):
+            status = (await client2.get("/api/status", headers=OPERATOR)).json()
+            assert status["state"] == "goals"
+            assert status["examination_id"] == exam
+            assert (await client2.get("/api/goals", headers=OPERATOR)).json()[
+                "goals"
+            ] == goals_before
+            path_after = (await client2.get("/api/path", headers=OPERATOR)).json()
+            assert np.allclose(path_after["points_m"], path_before["points_m"], atol=1e-12)
+            # The unfinished recording of the first run reads up to its last flush.
+            station.recorder.flush()  # type: ignore[union-attr]
+            topics = {m.topic for m in read_recording(recording)}
+            assert "/mag/raw" in topics and "/workflow/event" in topics
+            # The resumed examination goes on: a withdrawal can start from its goals.
+            await client2.post("/api/lease", headers=OPERATOR)
+            r = await act(client2, "start_withdrawal", {"method": "teleop", "visits": [1]})
+            assert r.status_code == 200, r.text
+            listing = (await client2.get("/api/examinations", headers=OPERATOR)).json()
+            assert [e["id"] for e in listing["examinations"]] == [exam]
+
+
+def test_storage_is_wal_and_keeps_the_audit(tmp_path: Path) -> None:
+    db = Storage(tmp_path / "x.sqlite3")
+    assert db.journal_mode == "wal"
+    exam = db.create_examination([1.0, 0.0, 0.0])
+    db.audit("ada", "operator", "calibrate", {"frames": 50}, 200, "ok")
+    db.save_goals(exam, [{"id": 3, "s": 0.5, "point_m": [0, 0, 0.09], "name": "p"}])
+    db.close()
+    again = Storage(tmp_path / "x.sqlite3")
+    assert again.goals(exam) == [{"id": 3, "s": 0.5, "point_m": [0, 0, 0.09], "name": "p"}]
+    assert again.audit_log()[0]["who"] == "ada"
+    assert again.interrupted() is not None and again.interrupted()["id"] == exam  # type: ignore[index]
+    again.close()
+
+
+def test_a_recording_whose_writer_never_finished_is_readable(tmp_path: Path) -> None:
+    clock = SimClock()
+    recorder = Recorder(tmp_path / "r.mcap", clock, flush_s=0.05)
+    for k in range(500):
+        recorder.write("/mag/raw", {"t_s": k * 0.01, "B_T": np.ones((80, 3)) * k}, k * 0.01)
+    assert recorder.flush()
+    messages = list(read_recording(tmp_path / "r.mcap"))
+    assert len(messages) == 500
+    assert messages[-1].data["B_T"][0][0] == 499
+    assert messages[0].schema == "capnav.MagFrame"
+    recorder.close()
+    assert len(list(read_recording(tmp_path / "r.mcap"))) == 500
+
+
+@pytest.mark.asyncio
+async def test_loop_counts_missed_deadlines_and_skips_ahead() -> None:
+    clock = SimClock()  # free-running: a step "takes" the clock time it advances
+    durations = iter([0.0, 0.0, 0.035, 0.0, 0.0] + [0.0] * 100)
+    seen: list[float] = []
+
+    async def step(t: float) -> None:
+        seen.append(t)
+        clock.advance_to(clock.now() + next(durations))
+
+    loop = PeriodicLoop("test", clock, 0.01, step)
+    task = asyncio.create_task(loop.run())
+    for _ in range(10_000):  # the loop yields once per tick on a free-running clock
+        if len(seen) >= 6:
+            break
+        await asyncio.sleep(0)
+    task.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await task
+    # Tick 2 ran 35 ms: it ended past its deadline and two more; the schedule skips them.
+    assert loop.stats.missed == 3
+    assert seen[3] == pytest.approx(seen[2] + 0.04)
+
+
+@pytest.mark.asyncio
+async def test_mailbox_and_client_queue_drop_the_oldest() -> None:
+    box: Mailbox[int] = Mailbox()
+    for k in range(5):
+        box.post(k)
+    assert await box.take() == 4 and box.dropped == 4
+    queue = ClientQueue(Principal("o", "observer"), capacity=3)
+    for k in range(10):
+        queue.offer({"k": k})
+    assert queue.dropped == 7
+    assert [(await queue.get())["k"] for _ in range(3)] == [7, 8, 9]
