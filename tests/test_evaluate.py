@@ -88,3 +88,77 @@ def test_table_and_scenario_are_exclusive(capsys: pytest.CaptureFixture[str]) ->
     with pytest.raises(SystemExit):
         main(["evaluate", "--table", "ap", "--scenario", "pvc-straight"])
     assert "not allowed" in capsys.readouterr().err
+
+
+def _short_tube(tmp_path: Path) -> Path:
+    path = tmp_path / "short.json"
+    path.write_text(
+        json.dumps(
+            {
+                "name": "short",
+                "material": "pvc",
+                "centerline_mm": [[-60, 0, 90], [60, 0, 90]],
+                "radius_mm": 10.0,
+                "goals_s": [0.35, 0.7],
+            }
+        ),
+        encoding="utf-8",
+    )
+    return path
+
+
+def test_examinations_write_the_withdrawal_part_of_the_contract_and_plots(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "eval.json"
+    plots = tmp_path / "plots"
+    argv = ["evaluate", "--scenario", str(_short_tube(tmp_path)), "--withdrawal", "tf"]
+    argv += ["--trials", "1", "--seed", "3", "--json", str(out), "--plots", str(plots), "--quiet"]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "Table III" in printed and "tf" in printed
+    document = json.loads(out.read_text(encoding="utf-8"))
+    assert document["schema"] == "capnav.evaluate/1"
+    [row] = document["summary"]
+    assert set(row) == {"environment", "length_mm", "actuation", "insertion", "withdrawal"}
+    assert set(row["insertion"]) == {"trials", "success_rate", "speed_mm_s"}
+    [run] = document["runs"]
+    assert run["inserted"] and row["insertion"]["success_rate"] == 1.0
+    tf = row["withdrawal"]["tf"]
+    assert {"success_rate", "accuracy_mm_mean", "accuracy_mm_std", "speed_mm_s"} <= set(tf)
+    visits = run["withdrawal"]["tf"]["visits"]
+    # Two goals: deepest first, then the other, then the first revisited.
+    assert [v["goal_s"] for v in visits] == [0.7, 0.35, 0.7]
+    reached = [v for v in visits if v["reached"]]
+    assert tf["success_rate"] == pytest.approx(len(reached) / len(visits), abs=1e-3)
+    if reached:
+        mean = sum(v["accuracy_mm"] for v in reached) / len(reached)
+        assert tf["accuracy_mm_mean"] == pytest.approx(mean, abs=0.01)
+    # Repeatability: the two final positions at the revisited goal.
+    first, _, again = visits
+    gap = float(np.linalg.norm(np.subtract(first["final_position_m"], again["final_position_m"])))
+    assert tf["repeatability_mm"] == pytest.approx(gap * 1e3, abs=0.01)
+    assert [p.suffix for p in plots.iterdir()] == [".png"]
+
+
+def test_a_bad_withdrawal_method_is_refused_before_anything_runs(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["evaluate", "--scenario", "pvc-straight", "--withdrawal", "tf,walk"]
+    assert main(argv) == 2
+    assert "--withdrawal" in capsys.readouterr().err
+
+
+def test_tracking_runs_summarise_into_the_tracking_keys(tmp_path: Path) -> None:
+    from server.commands.evaluate import summarise
+    from server.evaluation.navigation import run_tracking, tracking_record
+
+    scenario = load_scenario(_short_tube(tmp_path))
+    record = tracking_record(run_tracking(scenario, "rrma", 1))
+    [row] = summarise([record])
+    assert set(row) == {"environment", "length_mm", "actuation", "tracking"}
+    tracking = row["tracking"]
+    assert set(tracking) == {"trials", "success_rate", "error_mm_mean", "error_mm_std"}
+    assert tracking["success_rate"] == (1.0 if record["reached"] else 0.0)
+    if record["reached"]:
+        assert tracking["error_mm_mean"] == pytest.approx(record["tracking_error_mm"], abs=0.01)

@@ -158,6 +158,7 @@ def _one_run(job: Job) -> dict[str, Any]:
         run_examination(scenario, seed, methods, actuation, keep_traces=traces)
     )
     record["actuation"] = actuation
+    record["scenario"] = name  # what loads it again (a built-in name or a file), for plots
     return record
 
 

@@ -30,7 +30,7 @@ def save_plots(runs: list[dict[str, Any]], directory: Path) -> list[Path]:
         points = run.get("path_points_m")
         if not points:
             continue
-        tube = load_scenario(run["environment"]).tube
+        tube = load_scenario(run.get("scenario", run["environment"])).tube
         centre = tube.points(np.linspace(0.0, tube.length_m, 400)) * 1e3
         path = np.asarray(points) * 1e3
         fig, (top, side) = plt.subplots(1, 2, figsize=(13, 5))

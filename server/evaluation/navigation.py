@@ -63,6 +63,8 @@ class TrackingResult:
     scenario: str
     actuation: str
     seed: int
+    length_m: float
+    """The tube's length, m."""
     reached: bool
     reason: str
     time_s: float
@@ -142,6 +144,7 @@ def run_tracking(
         scenario=scenario.name,
         actuation=method.value,
         seed=seed,
+        length_m=scenario.tube.length_m,
         reached=state.reason == "settled",
         reason=state.reason,
         time_s=station.t_s,
@@ -418,6 +421,7 @@ def tracking_record(result: TrackingResult) -> dict[str, Any]:
         "environment": result.scenario,
         "actuation": result.actuation,
         "seed": result.seed,
+        "length_mm": round(result.length_m * 1e3, 1),
         "reached": result.reached,
         "reason": result.reason,
         "time_s": round(result.time_s, 3),
