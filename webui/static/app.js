@@ -1,0 +1,744 @@
+// capnav physician UI: login, the workflow, the live 3-D view, goals, tele-op, telemetry,
+// history. The daemon is the single source of truth: this page shows /api/status (polled)
+// and the WebSocket telemetry, and every button maps to one documented API call.
+
+import { Api, ApiError, Live, storedToken, storeToken } from "./api.js";
+import { View3D } from "./view3d.js";
+import { StripChart } from "./plots.js";
+import { Teleop } from "./teleop.js";
+import { GoalList, ProgressTable, parseVisits } from "./goals.js";
+import { History } from "./history.js";
+
+const $ = (id) => document.getElementById(id);
+
+const STATUS_PERIOD_MS = 500;
+const LEASE_RENEW_MS = 10000;
+const DOM_PERIOD_MS = 125; // text readouts refresh at 8 Hz
+const CHART_PERIOD_MS = 100; // the charts scroll through 30 s: 10 redraws a second are smooth
+// The 3-D view redraws on the animation frame after each telemetry frame (up to 30 Hz).
+const TELEMETRY_RATE_HZ = Number(new URLSearchParams(location.search).get("rate")) || 30;
+const LOOP_NAMES = ["sensor", "localization", "control", "robot", "motor"];
+
+const STEPS = ["insertion", "path", "goals", "withdrawal"];
+const STEP_OF_STATE = {
+  idle: "insertion",
+  ready: "insertion",
+  insertion: "insertion",
+  path: "path",
+  goals: "goals",
+  withdrawal: "withdrawal",
+  complete: "withdrawal",
+};
+const PATH_STATES = new Set(["goals", "withdrawal", "complete"]);
+const STEP_ACTIONS = {
+  insertion: ["calibrate", "start_insertion", "pause", "resume", "finish_insertion", "abort"],
+  path: ["generate_path", "abort"],
+  goals: ["start_withdrawal", "abort"],
+  withdrawal: ["start_withdrawal", "pause", "resume", "set_method", "confirm_goal", "abort", "reset"],
+};
+const ACTION_LABELS = {
+  calibrate: "Calibrate",
+  start_insertion: "Start insertion",
+  pause: "Pause",
+  resume: "Resume",
+  finish_insertion: "Finish insertion",
+  generate_path: "Generate path",
+  start_withdrawal: "Start withdrawal",
+  set_method: "Apply method",
+  confirm_goal: "Confirm goal reached",
+  abort: "Abort",
+  reset: "Go again",
+  acknowledge: "Acknowledge",
+};
+const STEP_HINTS = {
+  insertion:
+    "Insertion: automatic propulsion pushes the capsule through the tube and records its positions. " +
+    "Start, pause and resume as needed; finish when the capsule has reached the far end.",
+  path: "Path: the recorded positions become a smooth path. Generate it.",
+  goals:
+    "Goals: click on the green path in the 3-D view to add a goal (it snaps to the path). " +
+    "Name, reorder or delete goals, choose the withdrawal method, then start withdrawal.",
+  withdrawal:
+    "Withdrawal: the capsule is driven to each goal in turn; the results appear below. " +
+    "With tele-operation, drive it with the jog pad or the keys and confirm each goal.",
+};
+
+// ----- page state -----
+const ui = {
+  api: null,
+  live: null,
+  me: null,
+  status: null,
+  telemetry: null,
+  examinationId: undefined,
+  pathLoaded: false,
+  pathLoading: false,
+  goals: [],
+  results: [],
+  timers: [],
+  statusBusy: false,
+  ticks: 0,
+  lastDom: 0,
+  lastCharts: 0,
+};
+const stats = { telemetry: 0, frames: 0, renderMs: 0, renderMax: 0, jogs: 0 };
+
+const view = new View3D($("view3d"));
+const charts = {
+  speed: new StripChart($("plot-speed"), [{ name: "|v|" }], { min: 0, digits: 2 }),
+  residual: new StripChart($("plot-residual"), [{ name: "residual" }], { min: 0, digits: 2 }),
+  quality: new StripChart($("plot-quality"), [{ name: "quality" }], { min: 0, max: 1, digits: 2 }),
+  force: new StripChart($("plot-force"), [{ name: "|F|" }, { name: "Fx" }, { name: "Fy" }, { name: "Fz" }], {
+    digits: 1,
+  }),
+  loops: new StripChart($("plot-loops"), LOOP_NAMES.map((name) => ({ name })), { min: 0, digits: 1 }),
+};
+const goalList = new GoalList($("goal-list"), {
+  rename: (goal, name) =>
+    command(() => operation("rename_goal", { id: goal.id, name }, () => ui.api.patch(`/api/goals/${goal.id}`, { name })), refreshGoals),
+  remove: (goal) =>
+    command(() => operation("delete_goal", { id: goal.id }, () => ui.api.del(`/api/goals/${goal.id}`)), refreshGoals),
+  reorder: (ids) =>
+    command(() => operation("order_goals", { ids }, () => ui.api.put("/api/goals/order", { ids })), refreshGoals),
+});
+const progress = new ProgressTable($("progress").querySelector("tbody"));
+const history = new History($("history-table").querySelector("tbody"), $("history-detail"), () => ui.api, logEvent);
+const teleop = new Teleop($("jogpad"), $("jog-speed"), $("jog-speed-text"), $("jog-active"), sendJog, jogReason);
+
+window.capnav = { ui, view, charts, stats, teleop };
+
+// ----- small helpers -----
+function mm(v, digits = 1) {
+  return (v * 1000).toFixed(digits);
+}
+function vecMm(p) {
+  return p ? `(${mm(p[0])}, ${mm(p[1])}, ${mm(p[2])}) mm` : "—";
+}
+function vecUnit(p) {
+  return p ? `(${p[0].toFixed(2)}, ${p[1].toFixed(2)}, ${p[2].toFixed(2)})` : "—";
+}
+function norm(v) {
+  return v ? Math.hypot(v[0], v[1], v[2]) : NaN;
+}
+function isObserver() {
+  return ui.me !== null && ui.me.role !== "operator";
+}
+function lease() {
+  return ui.status ? ui.status.lease : null;
+}
+function iHoldLease() {
+  const l = lease();
+  return l !== null && l !== undefined && ui.me !== null && l.holder === ui.me.name;
+}
+function leaseHeldByOther() {
+  const l = lease();
+  return l !== null && l !== undefined && ui.me !== null && l.holder !== ui.me.name;
+}
+
+export function logEvent(text, kind = "info") {
+  const list = $("events");
+  const li = document.createElement("li");
+  li.className = kind;
+  const t = ui.status ? `${ui.status.t_s.toFixed(1)} s` : "";
+  li.textContent = `${t}  ${text}`;
+  list.prepend(li);
+  while (list.children.length > 60) list.lastChild.remove();
+}
+
+// One daemon operation: over the WebSocket when it is open (a refusal comes back as a result
+// frame, not as an HTTP error the browser logs), else through its REST route.
+async function operation(name, params, rest) {
+  if (ui.live && ui.live.open) {
+    const result = await ui.live.action(name, params);
+    if (!result.ok) throw new ApiError(result.status, result.detail);
+    return result.data;
+  }
+  return rest();
+}
+
+// Runs an API call; errors are shown, never thrown into the page.
+async function command(call, then) {
+  try {
+    await ensureLease();
+    const result = await call();
+    if (then) await then();
+    return result;
+  } catch (error) {
+    logEvent(error instanceof ApiError ? `refused: ${error.detail}` : String(error), "error");
+    return null;
+  } finally {
+    refreshStatus();
+  }
+}
+
+// ----- login -----
+function showLogin(message) {
+  $("login").hidden = false;
+  $("login-error").textContent = message || "";
+  $("login-token").focus();
+}
+
+async function login(token) {
+  const api = new Api(token);
+  let me;
+  try {
+    me = await api.get("/api/whoami");
+  } catch (error) {
+    storeToken(null);
+    showLogin(error.status === 401 ? "This token is not valid." : `Cannot log in: ${error.detail}`);
+    return;
+  }
+  storeToken(token);
+  ui.api = api;
+  ui.me = me;
+  $("login").hidden = true;
+  $("user").textContent = `${me.name} (${me.role})`;
+  document.body.classList.toggle("observer", isObserver());
+  $("observer-note").hidden = !isObserver();
+  await start();
+}
+
+async function start() {
+  try {
+    view.setGeometry(await ui.api.get("/api/geometry"));
+  } catch (error) {
+    logEvent(`geometry: ${error.detail || error}`, "error");
+  }
+  ui.live = new Live(ui.api.token, TELEMETRY_RATE_HZ, {
+    telemetry: onTelemetry,
+    event: onEvent,
+    open: () => setConnected(true),
+    close: () => setConnected(false),
+  });
+  await refreshStatus();
+  ui.timers.push(setInterval(refreshStatus, STATUS_PERIOD_MS));
+  ui.timers.push(setInterval(renewLease, LEASE_RENEW_MS));
+}
+
+function logout() {
+  if (iHoldLease()) ui.api.del("/api/lease").catch(() => {});
+  for (const t of ui.timers) clearInterval(t);
+  ui.timers = [];
+  if (ui.live) ui.live.close();
+  ui.live = null;
+  ui.me = null;
+  ui.status = null;
+  storeToken(null);
+  setConnected(false);
+  showLogin();
+}
+
+function setConnected(ok) {
+  const pill = $("conn");
+  pill.dataset.ok = String(ok);
+  pill.textContent = ok ? `live ${TELEMETRY_RATE_HZ} Hz` : "offline";
+}
+
+// ----- status -----
+async function refreshStatus() {
+  if (!ui.api || ui.statusBusy) return;
+  ui.statusBusy = true;
+  try {
+    applyStatus(await ui.api.get("/api/status"));
+  } catch (error) {
+    if (error.status === 401) logout();
+  } finally {
+    ui.statusBusy = false;
+  }
+}
+
+function applyStatus(status) {
+  const previous = ui.status;
+  ui.status = status;
+  ui.ticks += 1;
+  if (status.examination_id !== ui.examinationId) {
+    // A new examination: forget the old path, trail, goals and results.
+    if (ui.examinationId !== undefined) newExamination();
+    ui.examinationId = status.examination_id;
+  }
+  if (previous && previous.state !== "insertion" && status.state === "insertion" && !previous.paused
+    && (previous.state === "idle" || previous.state === "ready")) {
+    view.clearTrail();
+  }
+  // "phase" is the state under a latched fault or e-stop (the daemon's extension).
+  const phase = status.phase || status.state;
+  if (PATH_STATES.has(phase) && !ui.pathLoaded) loadPath();
+  if (ui.pathLoaded && (phase === "idle" || phase === "ready" || phase === "insertion")) {
+    ui.pathLoaded = false;
+    view.setPath(null);
+  }
+  const stateChanged = !previous || previous.state !== status.state;
+  if (ui.pathLoaded && (stateChanged || ui.ticks % 2 === 0)) refreshGoals();
+  if ((status.state === "withdrawal" || status.state === "complete") && (stateChanged || ui.ticks % 2 === 0)) {
+    refreshResults();
+  }
+  renderStatus();
+}
+
+function newExamination() {
+  ui.pathLoaded = false;
+  ui.goals = [];
+  ui.results = [];
+  view.setPath(null);
+  view.setRecorded([]);
+  view.setGoals([]);
+  view.clearTrail();
+  goalList.render([], "");
+  progress.render([], [], null, []);
+}
+
+async function loadPath() {
+  if (ui.pathLoading) return;
+  ui.pathLoading = true;
+  try {
+    const path = await ui.api.get("/api/path");
+    view.setPath(path);
+    if (Array.isArray(path.insertion_m)) view.setRecorded(path.insertion_m);
+    view.frame(path.points_m);
+    ui.pathLoaded = true;
+    await refreshGoals();
+  } catch (error) {
+    logEvent(`path: ${error.detail || error}`, "error");
+  } finally {
+    ui.pathLoading = false;
+  }
+}
+
+async function refreshGoals() {
+  try {
+    const data = await ui.api.get("/api/goals");
+    ui.goals = data.goals;
+    renderGoals();
+  } catch (error) {
+    logEvent(`goals: ${error.detail || error}`, "error");
+  }
+}
+
+async function refreshResults() {
+  try {
+    const data = await ui.api.get("/api/results");
+    ui.results = data.results;
+    renderGoals();
+  } catch (error) {
+    logEvent(`results: ${error.detail || error}`, "error");
+  }
+}
+
+// ----- permissions: why something cannot be done now -----
+function actionEntry(action) {
+  return ui.status ? ui.status.actions.find((a) => a.action === action) : undefined;
+}
+
+function controlReason() {
+  if (!ui.me) return "not logged in";
+  if (isObserver()) return "Observer mode: read-only";
+  const l = lease();
+  if (leaseHeldByOther()) return `control is held by ${l.holder}`;
+  return "";
+}
+
+function actionReason(action) {
+  if (isObserver()) return "Observer mode: read-only";
+  const entry = actionEntry(action);
+  if (!entry) return ui.status ? "not offered by the daemon" : "no status yet";
+  if (!entry.allowed) return entry.reason || "not allowed now";
+  return controlReason();
+}
+
+// Goals are edited in the goals step, and again once a withdrawal is complete.
+const GOAL_EDIT_STATES = new Set(["goals", "complete"]);
+
+function goalsEditReason() {
+  const why = controlReason();
+  if (why) return why;
+  if (!ui.status || !GOAL_EDIT_STATES.has(ui.status.state)) {
+    return "goals can be edited in the Goals step (or after a withdrawal)";
+  }
+  return "";
+}
+
+function jogReason() {
+  const why = controlReason();
+  if (why) return why;
+  if (!ui.status) return "no status yet";
+  if (ui.status.state === "fault" || ui.status.state === "estop") return "the station is stopped";
+  // The daemon's rule: jogging drives a tele-operated withdrawal.
+  const entry = actionEntry("jog");
+  if (entry && !entry.allowed) return entry.reason || "jogging is not allowed now";
+  if (!entry && !(ui.status.state === "withdrawal" && ui.status.method === "teleop")) {
+    return "jog needs a tele-operated withdrawal: choose Tele-operation and start withdrawal";
+  }
+  if (ui.status.paused) return "the withdrawal is paused";
+  if (!ui.live || !ui.live.open) return "no live link";
+  return "";
+}
+
+// ----- lease -----
+async function ensureLease() {
+  if (!ui.me || isObserver() || iHoldLease()) return;
+  if (leaseHeldByOther()) throw new ApiError(409, `control is held by ${lease().holder}`);
+  const got = await ui.api.post("/api/lease");
+  if (ui.status) ui.status.lease = got;
+}
+
+async function renewLease() {
+  if (iHoldLease()) {
+    try {
+      ui.status.lease = await ui.api.post("/api/lease");
+    } catch (error) {
+      logEvent(`lease: ${error.detail}`, "error");
+    }
+  }
+}
+
+// ----- workflow actions -----
+const actionButtons = new Map();
+
+function buildActionButtons() {
+  const box = $("actions");
+  for (const action of Object.keys(ACTION_LABELS)) {
+    if (action === "acknowledge") continue;
+    const wrap = document.createElement("div");
+    wrap.className = "action";
+    const button = document.createElement("button");
+    button.type = "button";
+    button.dataset.action = action;
+    button.textContent = ACTION_LABELS[action];
+    if (action === "abort") button.classList.add("danger");
+    const why = document.createElement("span");
+    why.className = "why";
+    wrap.append(button, why);
+    box.append(wrap);
+    button.addEventListener("click", () => runAction(action));
+    actionButtons.set(action, { wrap, button, why });
+  }
+}
+
+function actionParams(action) {
+  if (action === "start_withdrawal") {
+    const params = { method: $("method").value };
+    // The physician types list positions (from 1); the daemon takes goal ids.
+    const visits = parseVisits($("visits").value, ui.goals.length);
+    if (visits.error) throw new ApiError(422, visits.error);
+    if (visits.value) params.visits = visits.value.map((i) => ui.goals[i].id);
+    return params;
+  }
+  if (action === "set_method") return { method: $("method").value };
+  return {};
+}
+
+async function runAction(action) {
+  let params;
+  try {
+    params = actionParams(action);
+  } catch (error) {
+    logEvent(`${ACTION_LABELS[action]}: ${error.detail}`, "error");
+    return;
+  }
+  await command(async () => {
+    await operation(action, params, () => ui.api.post(`/api/workflow/${action}`, params));
+    logEvent(`${ACTION_LABELS[action] || action}: done`);
+  });
+}
+
+async function estop() {
+  const sentWs = ui.live ? ui.live.send({ type: "estop" }) : false;
+  logEvent("STOP pressed", "error");
+  if (ui.api) {
+    try {
+      await ui.api.post("/api/estop");
+    } catch (error) {
+      if (!sentWs) logEvent(`STOP failed: ${error.detail}`, "error");
+    }
+  }
+  refreshStatus();
+}
+
+function onPick(s) {
+  const reason = goalsEditReason();
+  if (reason) {
+    logEvent(`cannot add a goal: ${reason}`, "error");
+    return;
+  }
+  const name = `Goal ${ui.goals.length + 1}`;
+  // The daemon snaps s onto its path and announces the goal (a "goal-added" event).
+  command(() => operation("add_goal", { s, name }, () => ui.api.post("/api/goals", { s, name })), refreshGoals);
+}
+
+function sendJog(frame) {
+  if (!iHoldLease()) {
+    ensureLease().catch((error) => logEvent(`jog: ${error.detail || error}`, "error"));
+  }
+  const ok = ui.live ? ui.live.send(frame) : false;
+  if (ok) stats.jogs += 1;
+  return ok;
+}
+
+// ----- telemetry -----
+function onTelemetry(frame) {
+  ui.telemetry = frame;
+  stats.telemetry += 1;
+  view.setLive(frame.estimate, frame.actuator, frame.reference_point_m);
+  const t = frame.t_s;
+  const e = frame.estimate;
+  charts.speed.push(t, [e ? norm(e.velocity_m_s) * 1000 : null]);
+  charts.residual.push(t, [e && e.residual_T !== null ? e.residual_T * 1e6 : null]);
+  charts.quality.push(t, [e ? e.quality : null]);
+  const f = frame.force_N;
+  charts.force.push(t, f ? [norm(f) * 1000, f[0] * 1000, f[1] * 1000, f[2] * 1000] : [null, null, null, null]);
+  const loops = frame.loops || {};
+  charts.loops.push(t, LOOP_NAMES.map((n) => (loops[n] ? loops[n].lateness_p99_ms : null)));
+  if (ui.status && frame.state !== ui.status.state) refreshStatus();
+}
+
+function onEvent(frame) {
+  const { type, event, message, t_s: t, ...rest } = frame;
+  const details = message !== undefined
+    ? message
+    : Object.entries(rest)
+      .map(([k, v]) => `${k}=${typeof v === "number" ? +v.toFixed(4) : JSON.stringify(v)}`)
+      .join(" ");
+  logEvent(`${event}: ${details}`, event.includes("fault") || event.includes("estop") ? "error" : "event");
+  if (event.startsWith("goal") || event.startsWith("withdrawal") || event.startsWith("visit")) refreshResults();
+  refreshStatus();
+}
+
+// ----- rendering -----
+function renderStatus() {
+  const s = ui.status;
+  if (!s) return;
+  const pill = $("state-pill");
+  pill.textContent = s.paused ? `${s.state} (paused)` : s.state;
+  pill.dataset.state = s.state;
+  document.body.dataset.state = s.state;
+
+  // The step sequence; a fault or e-stop keeps the step it interrupted.
+  const step = STEP_OF_STATE[s.phase || s.state] || ui.lastStep || "insertion";
+  ui.lastStep = step;
+  const at = STEPS.indexOf(step);
+  for (const li of $("steps").children) {
+    const i = STEPS.indexOf(li.dataset.step);
+    li.classList.toggle("current", i === at);
+    li.classList.toggle("done", i < at || (s.state === "complete" && i === at));
+  }
+  $("steps").dataset.current = step;
+  $("step-hint").textContent = s.state === "complete"
+    ? "Withdrawal complete: see the results. \u201cGo again\u201d returns to the goals."
+    : STEP_HINTS[step];
+  for (const box of document.querySelectorAll(".stepbox")) {
+    box.hidden = !box.dataset.for.split(" ").includes(step);
+  }
+
+  // Buttons of this step, each enabled or with its reason.
+  const shown = new Set(STEP_ACTIONS[step]);
+  const canNow = [];
+  for (const [action, { wrap, button, why }] of actionButtons) {
+    wrap.hidden = !shown.has(action);
+    const reason = actionReason(action);
+    button.disabled = Boolean(reason);
+    button.title = reason || ACTION_LABELS[action];
+    // The daemon's reasons start with the action's name; the button already says it.
+    why.textContent = reason.startsWith(`${action}: `) ? reason.slice(action.length + 2) : reason;
+    if (!reason && shown.has(action)) canNow.push(ACTION_LABELS[action]);
+  }
+  $("can-now").textContent = canNow.length ? `You can now: ${canNow.join(", ")}.` : "Nothing to do now.";
+
+  // Fault / e-stop banner.
+  const banner = $("banner");
+  const stopped = s.state === "fault" || s.state === "estop";
+  banner.hidden = !stopped;
+  if (stopped) {
+    banner.dataset.kind = s.state;
+    $("banner-title").textContent = s.state === "estop" ? "EMERGENCY STOP" : "FAULT";
+    const reason = s.fault && s.fault.reason ? s.fault.reason : s.state === "estop" ? "STOP was pressed" : "";
+    $("banner-reason").textContent = reason;
+    const why = actionReason("acknowledge");
+    $("banner-ack").disabled = Boolean(why);
+    $("banner-ack").title = why || "Acknowledge and clear";
+    $("banner-ack-why").textContent = why;
+  }
+
+  renderLease();
+  renderGoals();
+  const jogWhy = jogReason();
+  teleop.setEnabled(jogWhy);
+  $("jog-why").textContent = jogWhy;
+  renderDevices(s.devices, s.loops);
+  if (!ui.telemetry) renderReadouts(s.estimate, s.actuator, s.t_s);
+}
+
+function renderLease() {
+  const l = lease();
+  let text = "lease: free";
+  if (l) text = `lease: ${iHoldLease() ? "you" : l.holder} (${Math.round(l.expires_in_s)} s)`;
+  $("lease-text").textContent = text;
+  $("lease").dataset.mine = String(iHoldLease());
+  const acquire = $("lease-acquire");
+  const release = $("lease-release");
+  const base = isObserver() ? "Observer mode: read-only" : "";
+  acquire.disabled = Boolean(base) || iHoldLease() || leaseHeldByOther();
+  acquire.title = base || (iHoldLease() ? "you hold the lease" : leaseHeldByOther() ? `held by ${l.holder}` : "Take control");
+  release.disabled = !iHoldLease();
+  release.title = iHoldLease() ? "Release control" : "you do not hold the lease";
+}
+
+function goalStatuses() {
+  const s = ui.status;
+  const statuses = new Map();
+  for (const r of ui.results) statuses.set(r.goal_id, r.reached ? "reached" : "failed");
+  // status.visits holds the goal ids of the withdrawal's visits, in order.
+  if (s && s.state === "withdrawal" && s.visit !== null && s.visits && s.visits[s.visit] !== undefined) {
+    statuses.set(s.visits[s.visit], "active");
+  }
+  return statuses;
+}
+
+function renderGoals() {
+  const statuses = goalStatuses();
+  view.setGoals(ui.goals.map((g) => ({ ...g, status: statuses.get(g.id) })));
+  const reason = goalsEditReason();
+  goalList.render(ui.goals, reason);
+  $("goals-why").textContent = ui.pathLoaded ? reason : "the path is not generated yet";
+  const s = ui.status;
+  progress.render(ui.goals, ui.results, s ? s.visit : null, s && s.visits ? s.visits : [], s ? s.state : "");
+  if (s && s.method && document.activeElement !== $("method")) $("method").value = s.method;
+}
+
+function renderDevices(devices, loops) {
+  if (devices) {
+    const body = $("devices").querySelector("tbody");
+    body.replaceChildren(
+      ...Object.entries(devices).map(([name, d]) => {
+        const tr = document.createElement("tr");
+        tr.dataset.device = name;
+        const ok = /^(ok|enabled|connected|ready|running|active)$/i.test(d.state);
+        tr.innerHTML = `<td>${name}</td><td class="${ok ? "ok" : "bad"}"></td><td class="muted"></td>`;
+        tr.children[1].textContent = d.state;
+        tr.children[2].textContent = d.detail || "";
+        return tr;
+      }),
+    );
+  }
+  if (loops) {
+    const body = $("loops").querySelector("tbody");
+    body.replaceChildren(
+      ...Object.entries(loops).map(([name, l]) => {
+        const tr = document.createElement("tr");
+        const cells = [
+          name,
+          l.rate_hz !== undefined && l.rate_hz !== null ? l.rate_hz.toFixed(0) : "—",
+          l.lateness_p99_ms !== undefined && l.lateness_p99_ms !== null ? l.lateness_p99_ms.toFixed(1) : "—",
+          l.missed ?? "—",
+          l.overruns ?? "—",
+        ];
+        for (const c of cells) {
+          const td = document.createElement("td");
+          td.textContent = String(c);
+          tr.append(td);
+        }
+        return tr;
+      }),
+    );
+  }
+}
+
+function renderReadouts(e, a, t) {
+  $("clock").textContent = `t = ${t.toFixed(1)} s`;
+  $("ro-capsule").textContent = e ? vecMm(e.position_m) : "—";
+  $("ro-heading").textContent = e ? vecUnit(e.heading) : "—";
+  $("ro-actuator").textContent = a ? vecMm(a.position_m) : "—";
+  $("ro-speed").textContent = e ? `${(norm(e.velocity_m_s) * 1000).toFixed(2)} mm/s` : "—";
+  const f = ui.telemetry || ui.status;
+  const hold = f && f.hold_reason ? ` (hold: ${f.hold_reason})` : "";
+  $("ro-mode").textContent = f && f.mode ? `${f.mode}${hold}` : hold ? hold.trim() : "—";
+  $("ro-loc").textContent = e
+    ? `${e.status}, residual ${e.residual_T !== null ? (e.residual_T * 1e6).toFixed(2) : "—"} µT, quality ${e.quality !== null ? e.quality.toFixed(2) : "—"}`
+    : "—";
+  $("trail-count").textContent = `${view.trail.length} points`;
+  $("trail-length").textContent = `${mm(view.trailLength(), 0)} mm`;
+}
+
+// One animation-frame loop draws every canvas that changed; text readouts at 8 Hz.
+function frameLoop(now) {
+  stats.frames += 1;
+  const t0 = performance.now();
+  view.draw();
+  if (now - ui.lastCharts >= CHART_PERIOD_MS) {
+    ui.lastCharts = now;
+    for (const chart of Object.values(charts)) chart.draw();
+  }
+  if (ui.telemetry && now - ui.lastDom >= DOM_PERIOD_MS) {
+    ui.lastDom = now;
+    const f = ui.telemetry;
+    renderReadouts(f.estimate, f.actuator, f.t_s);
+    if (f.devices || f.loops) renderDevices(f.devices, f.loops);
+    if (ui.status && f.lease !== undefined) {
+      ui.status.lease = f.lease;
+      renderLease();
+    }
+  }
+  const dt = performance.now() - t0;
+  stats.renderMs += dt;
+  stats.renderMax = Math.max(stats.renderMax, dt);
+  requestAnimationFrame(frameLoop);
+}
+
+// ----- wiring -----
+function wire() {
+  buildActionButtons();
+  view.onPick = onPick;
+  view.pickEnabled = () => ui.pathLoaded && !goalsEditReason();
+  $("estop").addEventListener("click", estop);
+  // Escape stops from anywhere, even while typing in a field.
+  window.addEventListener(
+    "keydown",
+    (e) => {
+      if (e.key === "Escape") {
+        e.preventDefault();
+        estop();
+      }
+    },
+    true,
+  );
+  $("banner-ack").addEventListener("click", () => runAction("acknowledge"));
+  $("lease-acquire").addEventListener("click", () => command(async () => {}));
+  $("lease-release").addEventListener("click", async () => {
+    try {
+      await ui.api.del("/api/lease");
+      logEvent("lease released");
+    } catch (error) {
+      logEvent(`lease: ${error.detail}`, "error");
+    }
+    refreshStatus();
+  });
+  $("logout").addEventListener("click", logout);
+  $("login-form").addEventListener("submit", (e) => {
+    e.preventDefault();
+    login($("login-token").value.trim());
+  });
+  for (const [name, id] of [["3d", "view-3d"], ["top", "view-top"], ["side", "view-side"], ["front", "view-front"]]) {
+    $(id).addEventListener("click", () => view.setView(name));
+  }
+  $("view-fit").addEventListener("click", () => view.frame(view.path ? view.path.points : view.trail));
+  $("view-all").addEventListener("click", () => view.frameStation());
+  $("show-trail").addEventListener("change", (e) => {
+    view.showTrail = e.target.checked;
+    view.dirty = true;
+  });
+  for (const tab of document.querySelectorAll("#tabs .tab")) {
+    tab.addEventListener("click", () => {
+      for (const other of document.querySelectorAll("#tabs .tab")) other.classList.toggle("active", other === tab);
+      $("exam").hidden = tab.dataset.tab !== "exam";
+      $("history").hidden = tab.dataset.tab !== "history";
+      if (tab.dataset.tab === "history") history.refresh();
+      else view.resize();
+    });
+  }
+  $("history-refresh").addEventListener("click", () => history.refresh());
+  requestAnimationFrame(frameLoop);
+}
+
+wire();
+const token = storedToken();
+if (token) login(token);
+else showLogin();
