@@ -24,9 +24,10 @@ log = logging.getLogger(__name__)
 
 STATIC = Path(__file__).resolve().parents[2] / "webui" / "static"
 _SWITCH_INTERVAL_S = 0.0005
-"""The GIL hand-over interval while the daemon runs. Python's default (5 ms) lets the
-localization and navigator threads hold the event loop up for 5 ms at a time; the sensor
-loop's lateness budget is 5 ms at p99."""
+"""The GIL hand-over interval while the daemon runs. Python's default (5 ms) lets a helper
+thread (the recorder's flush) hold the event loop up for 5 ms at a time; the sensor loop's
+lateness budget is 5 ms at p99. (Localization and the Navigator run in the compute worker
+process, :mod:`.compute`, not in threads of this one.)"""
 
 
 def create_app(station_factory: Callable[[], Station]) -> FastAPI:

@@ -137,6 +137,11 @@ class PeriodicLoop:
                 log.warning("%s loop: step failed: %s", self.name, error)
                 if self.on_error is not None:
                     self.on_error(error)
+            task = asyncio.current_task()
+            if task is not None and task.cancelling():
+                # Asked to stop, but a step swallowed the CancelledError (Python 3.11's
+                # asyncio.wait_for loses a cancellation that lands as its awaitable ends).
+                raise asyncio.CancelledError
             if perf_seconds() - started > period:
                 self.stats.overruns += 1
             ended = self.clock.now()

@@ -21,6 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from algorithms.navigator import NavigationError, WithdrawalMethod
 from server.daemon.auth import LeaseError, Principal
+from server.daemon.compute import WorkerError
 from server.daemon.station import Station
 from server.daemon.workflow import ACTIONS, GOAL_EDITS, IllegalActionError
 
@@ -182,7 +183,9 @@ async def _generate_path(station: Station, who: Principal, p: NoParams) -> dict[
     nav = station.workflow.navigator
     assert nav is not None
     async with station.nav_lock:
-        path = nav.generate_path()
+        await nav.call_async("generate_path")
+    path = nav.path
+    assert path is not None
     station._save()
     station.event("path", f"path of {path.length_m * 1e3:.1f} mm")
     return {"length_m": path.length_m}
@@ -423,6 +426,9 @@ async def _execute(station: Station, principal: Principal, op: Operation, raw: A
     except RefusedError as error:
         return OpResult(error.status, error.detail)
     except (IllegalActionError, NavigationError) as error:
+        return OpResult(409, str(error))
+    except WorkerError as error:
+        # The compute worker died under the operation: the station is safe-stopping.
         return OpResult(409, str(error))
     except ValueError as error:
         # A value the operation's own checks let through but an algorithm refused.

@@ -10,10 +10,11 @@ Loops (all on the station's clock, each with deadline statistics, see :mod:`.loo
 
 - ``sensor`` — the magnetometer frames at 100 Hz, recorded raw, handed to localization with
   the actuator's reported pose at each sensor's sample instant;
-- ``localization`` — one worker thread runs the Tracker on the newest frame (single-slot
-  mailbox: a frame it could not take in time is dropped and counted);
-- ``control`` — the Navigator at ``control_rate_hz``, in its own worker thread (an MPC solve
-  must not stall the event loop); its command goes through the safety supervisor;
+- ``localization`` — the Tracker runs on the newest frame in the compute worker process
+  (:mod:`.compute`; single-slot mailbox: a frame it could not take in time is dropped and
+  counted);
+- ``control`` — the Navigator at ``control_rate_hz``, in the same worker process (an MPC
+  solve must not hold the event loop's GIL); its command goes through the safety supervisor;
 - ``robot`` — arm state and the servo stream at the arm's servo rate, the setpoint shaped to
   the speed and acceleration limits;
 - ``motor`` — motor state and the hand-over of motor commands;
@@ -27,7 +28,6 @@ import asyncio
 import contextlib
 import logging
 import math
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -36,18 +36,17 @@ import numpy as np
 from numpy.typing import NDArray
 
 from algorithms.calibration import BackgroundResult, capture_background
-from algorithms.localization import ArrayModel, Estimate, Tracker
+from algorithms.localization import ArrayModel, Estimate
 from algorithms.localization.report_history import ActuatorReportHistory
-from algorithms.mpc import RobustMPC
-from algorithms.navigator import Navigator, NavigatorConfig, NavigatorStep
+from algorithms.navigator import NavigatorConfig, NavigatorStep
 from algorithms.teleop import JogCommand
-from algorithms.trajectory_following import mpc_config_for
 from drivers.clock import Clock, RealClock, perf_seconds
 from drivers.errors import DriverError
 from drivers.protocols import ArmState, DeviceState, RotatorState
 from drivers.types import MagFrame
 from server.config import StationConfig
 from server.daemon.auth import ControlLease, TokenAuth
+from server.daemon.compute import ComputeWorker, RemoteNavigator, WorkerError
 from server.daemon.kinematics import ActuatorMapping, ArmTarget, MotorTarget, nominal_kinematics
 from server.daemon.loops import LoopStats, Mailbox, PeriodicLoop
 from server.daemon.recorder import Recorder, log_message, pose_in_frame
@@ -146,7 +145,8 @@ class Station:
         self.storage: Storage | None = None
         self.recorder: Recorder | None = None
         self.watch = WatchInputs()
-        self.tracker: Tracker | None = None
+        self.tracker_ready = False
+        """The worker has a Tracker (a background is known)."""
         self.background: BackgroundResult | None = None
         self.estimate: Estimate | None = None
         self.last_step: NavigatorStep | None = None
@@ -164,14 +164,18 @@ class Station:
         self.nav_lock = asyncio.Lock()
         self.stop_timings: dict[str, float] = {}
         self.frames_read = 0
+        self.frames_seen = 0
+        """Frames the sensor loop took from the array (a tick may take several)."""
         self.frames_read_at_stop = 0
         """Frames recorded before the last safe stop's flush."""
         self.localization_stats = LoopStats("localization", 100.0)
         self._capture: tuple[list[MagFrame], asyncio.Future[list[MagFrame]], int] | None = None
-        self._loc_pool = ThreadPoolExecutor(1, thread_name_prefix="capnav-localize")
-        self._nav_pool = ThreadPoolExecutor(1, thread_name_prefix="capnav-navigator")
+        self.compute = ComputeWorker(self.navigator_config, on_death=self._worker_died)
+        self._model: ArrayModel | None = None
+        self._last_snapshot: dict[str, Any] | None = None
         self._tasks: list[asyncio.Task[None]] = []
-        self._mpc: RobustMPC | None = None
+        self._stop_tasks: set[asyncio.Task[None]] = set()
+        self._exam_direction = np.asarray(self.start_direction, float)
         self._last_state_record = {"arm": -math.inf, "motor": -math.inf}
         self._recording_parts = 0
         self.loops = self._make_loops()
@@ -203,7 +207,16 @@ class Station:
         }
 
     async def start(self) -> None:
-        """Phases: storage, devices (connect, enable), state, loops."""
+        """Phases: the compute worker, storage, devices (connect, enable), state, loops."""
+        # Localization and the Navigator run in one worker process, off this process's GIL;
+        # it builds trajectory following's MPC (~1 s) before it answers. First: the device
+        # states read below must not be a second old when the loops (and watchdogs) start.
+        await self.compute.start()
+        if self.devices.sim is not None:
+            # The simulated world's clock ran while the worker started: its frames and
+            # physics up to now are computed here, before any watchdog runs, not in a burst
+            # inside the first loop ticks (which read as a stall of the sensors).
+            self.devices.sim.advance(self.clock.now())
         directory = self.config.storage.directory
         self.storage = Storage(directory / "capnav.sqlite3")
         for name, device in self._device_items():
@@ -213,13 +226,6 @@ class Station:
             except DriverError as error:
                 self._latch("fault", f"{name}: {error}")
         await self._read_devices_once()
-        # Trajectory following's MPC takes ~1 s to build and holds the GIL while it does:
-        # built here, before the loops run, rather than in the first TF visit, where it
-        # would stall the sensor loop past its watchdog; every examination's Navigator
-        # shares it.
-        self._mpc = await asyncio.get_running_loop().run_in_executor(
-            self._nav_pool, lambda: RobustMPC(mpc_config_for(self.navigator_config.strategy))
-        )
         self._restore()
         loop = asyncio.get_running_loop()
         for name, periodic in self.loops.items():
@@ -238,11 +244,19 @@ class Station:
         for task in self._tasks:
             task.cancel()
         for task in self._tasks:
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+            # Re-cancelled until done: a cancellation swallowed inside a step (see
+            # PeriodicLoop.run) must not hang the shutdown.
+            while not task.done():
+                await asyncio.wait({task}, timeout=0.2)
+                if not task.done():
+                    task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                task.result()
         self._tasks.clear()
-        self._loc_pool.shutdown(wait=True)
-        self._nav_pool.shutdown(wait=True)
+        for pending in list(self._stop_tasks):
+            with contextlib.suppress(asyncio.CancelledError):
+                await pending
+        await self.compute.close()
         for _, device in self._device_items():
             await device.disconnect()
         if self.devices.sim is not None:
@@ -288,14 +302,16 @@ class Station:
             self.storage.end_examination(interrupted["id"], "interrupted")
             return
         try:
-            navigator = Navigator.restore(
-                snapshot, interrupted["start_direction"], self.navigator_config, self._mpc
+            navigator = RemoteNavigator.restore(
+                self.compute, snapshot, interrupted["start_direction"]
             )
         except ValueError as error:
             log.warning("examination %s cannot be resumed: %s", interrupted["id"], error)
             self.storage.end_examination(interrupted["id"], "interrupted")
             return
         self.workflow.navigator = navigator
+        self._exam_direction = np.asarray(interrupted["start_direction"], float)
+        self._last_snapshot = snapshot
         self.workflow.examination_id = interrupted["id"]
         self.workflow.load_goals(self.storage.goals(interrupted["id"]))
         self.workflow._push_goals()
@@ -349,6 +365,10 @@ class Station:
             self._sensor_frame(frame)
             # Behind (after a stall)? Take the queued frames now, all recorded, so the
             # localizer gets the newest and the loop does not stay a backlog behind.
+            # (Measured: at 4 periods the loop settles up to 3 frames behind, estimates
+            # 30 ms old when posted; at 2 periods 15-19 ms, but then a read often waits for
+            # the next frame inside the step, which the deadline statistics count as missed.
+            # A non-blocking "frames queued" query in the array protocol would allow both.)
             while self.clock.now() - frame.t_s > 4.0 * period:
                 frame = await self.devices.magnetometers.read_frame()
                 self._sensor_frame(frame)
@@ -359,6 +379,7 @@ class Station:
 
     def _sensor_frame(self, frame: MagFrame) -> None:
         self.watch.last_frame_t_s = frame.t_s
+        self.frames_seen += 1
         if self.recorder is not None:
             self.frames_read += 1
         self.record(
@@ -376,7 +397,7 @@ class Station:
             collected.append(frame)
             if len(collected) >= wanted and not future.done():
                 future.set_result(collected)
-        if self.tracker is not None:
+        if self.tracker_ready:
             try:
                 centers, moments = self.reports.at(frame.sample_t_s)
             except ValueError:
@@ -384,25 +405,19 @@ class Station:
             self.frames.post(_Frame(frame, centers, moments))
 
     async def _localization_task(self) -> None:
-        loop = asyncio.get_running_loop()
         stats = self.localization_stats
         while True:
             item = await self.frames.take()
-            tracker = self.tracker
-            if tracker is None:
+            if not self.tracker_ready or not self.compute.alive:
                 continue
             frame = item.frame
             started = perf_seconds()
             try:
-                estimate = await loop.run_in_executor(
-                    self._loc_pool,
-                    tracker.update,
-                    frame.t_s,
-                    frame.B_T,
-                    frame.usable,
-                    item.centers,
-                    item.moments,
+                estimate = await self.compute.localize(
+                    "update", frame.t_s, frame.B_T, frame.usable, item.centers, item.moments
                 )
+            except WorkerError:
+                continue  # the worker's death is a fault of its own (see _worker_died)
             except ValueError as error:
                 stats.errors += 1
                 log.warning("localization: %s", error)
@@ -445,12 +460,14 @@ class Station:
                 self.arm_state.tcp_rotation_base,
                 self.motor_state.angle_rad,
             ).center_m
-        loop = asyncio.get_running_loop()
         now = self.clock.now()
         async with self.nav_lock:
             if self.workflow.latch is not None or self.workflow.navigator is not nav:
                 return
-            step = await loop.run_in_executor(self._nav_pool, nav.step, now, estimate, center)
+            try:
+                step = await nav.step_async(now, estimate, center)
+            except WorkerError:
+                return  # the worker's death is a fault of its own (see _worker_died)
         self.last_step = step
         for name in step.events:
             await self._navigator_event(name)
@@ -664,13 +681,50 @@ class Station:
         self.mapping.forget_turn()
         nav = self.workflow.navigator
         if nav is not None and nav.phase.value in ("insertion", "withdrawal") and not nav.paused:
-            nav.pause(self.clock.now())
+            try:
+                nav.post("pause", self.clock.now())
+            except (WorkerError, ValueError) as error:
+                log.warning("safe stop: the Navigator did not pause: %s", error)
         self.event(kind, reason, level=4)
         self._save()
         self.frames_read_at_stop = self.frames_read
         if self.recorder is not None:
             # Everything up to the stop is on the disk before anyone looks.
             await asyncio.get_running_loop().run_in_executor(None, self.recorder.flush)
+
+    def _worker_died(self, reason: str) -> None:
+        """The compute worker crashed: no localization, no Navigator; safe stop."""
+        self.tracker_ready = False
+        self.estimate = None
+        task = asyncio.get_running_loop().create_task(self.safe_stop("fault", reason))
+        self._stop_tasks.add(task)
+        task.add_done_callback(self._stop_tasks.discard)
+
+    async def _restart_worker(self) -> None:
+        """A new compute worker after a crash: the Tracker from the background, and the
+        examination from its last snapshot (its path and goals, as after a daemon crash)."""
+        await self.compute.close()
+        self.compute = ComputeWorker(self.navigator_config, on_death=self._worker_died)
+        await self.compute.start()
+        if self._model is not None:
+            self._build_tracker(self._model)
+        wf = self.workflow
+        snapshot = self._last_snapshot
+        if wf.navigator is None:
+            return
+        wf.navigator = None
+        if snapshot is not None and snapshot.get("path") is not None:
+            try:
+                wf.navigator = RemoteNavigator.restore(self.compute, snapshot, self._exam_direction)
+            except ValueError as error:
+                log.warning("examination cannot be resumed after the worker's crash: %s", error)
+            else:
+                wf._push_goals()
+                self.event("resumed", "the examination resumes from its path and goals")
+                return
+        if self.storage is not None and wf.examination_id is not None:
+            self.storage.end_examination(wf.examination_id, "interrupted")
+        wf.examination_id = None
 
     async def _stop_device(self, name: str, stop: Any) -> float:
         try:
@@ -686,7 +740,13 @@ class Station:
         self.workflow.latch = Latch(kind, reason, self.clock.now())
 
     async def acknowledge(self) -> None:
-        """Clear a latch once every device is healthy again (re-enabling them)."""
+        """Clear a latch once every device is healthy again (re-enabling them), with a new
+        compute worker if the last one died."""
+        if not self.compute.alive:
+            try:
+                await self._restart_worker()
+            except (WorkerError, OSError, TimeoutError) as error:
+                raise IllegalActionError(f"cannot acknowledge: compute worker: {error}") from error
         problems = []
         for name, device in self._device_items():
             try:
@@ -772,22 +832,30 @@ class Station:
             noise_T=noise_T,
             capsule_moment_Am2=self.capsule_moment_Am2,
         )
-        self.tracker = Tracker(model)
-        self.tracker.hint_direction(self.start_direction)
+        self._model = model
+        self._build_tracker(model)
         self.workflow.calibrated = True
 
+    def _build_tracker(self, model: ArrayModel) -> None:
+        """A new Tracker in the worker (frames in flight are answered first, the frames
+        posted from now on go to the new one)."""
+        self.compute.post_localize("tracker", model, self.start_direction)
+        self.tracker_ready = True
+
     # ------------------------------------------------------------------ workflow glue
-    def new_examination(self, start_direction: FloatArray) -> Navigator:
+    def new_examination(self, start_direction: FloatArray) -> RemoteNavigator:
         assert self.storage is not None
-        navigator = Navigator(start_direction, self.navigator_config, self._mpc)
+        navigator = RemoteNavigator.new(self.compute, start_direction)
+        self._exam_direction = np.asarray(start_direction, float)
+        self._last_snapshot = None
         exam_id = self.storage.create_examination([float(x) for x in start_direction])
         self.workflow.navigator = navigator
         self.workflow.examination_id = exam_id
         self.workflow.goal_entries = []
         self.workflow.visit_goal_ids = []
         self._open_recorder(exam_id)
-        if self.tracker is not None:
-            self.tracker.hint_direction(start_direction)
+        if self.tracker_ready:
+            self.compute.post_localize("hint", start_direction)
         return navigator
 
     def submit_jog(self, direction: str, speed_m_s: float, duration_s: float) -> bool:
@@ -808,7 +876,13 @@ class Station:
         exam = self.workflow.examination_id
         if nav is None or exam is None or self.storage is None:
             return
-        self.storage.save_snapshot(exam, nav.snapshot())
+        try:
+            snapshot = nav.snapshot()
+        except WorkerError as error:
+            log.warning("examination %s: no snapshot: %s", exam, error)
+        else:
+            self._last_snapshot = snapshot
+            self.storage.save_snapshot(exam, snapshot)
         if nav.path is not None:
             self.storage.save_path(exam, nav.path.to_dict(), nav.path.length_m)
         self.storage.save_goals(exam, self.workflow.goals_view())

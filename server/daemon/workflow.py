@@ -13,7 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from algorithms.navigator import Navigator, NavigatorPhase
+from algorithms.navigator import NavigatorPhase
+from server.daemon.compute import RemoteNavigator
 
 ACTIONS: tuple[str, ...] = (
     "calibrate",
@@ -58,7 +59,7 @@ class Workflow:
 
     def __init__(self) -> None:
         self.calibrated = False
-        self.navigator: Navigator | None = None
+        self.navigator: RemoteNavigator | None = None
         self.latch: Latch | None = None
         self.examination_id: int | None = None
         self.goal_entries: list[GoalEntry] = []

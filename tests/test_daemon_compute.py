@@ -1,0 +1,254 @@
+"""The compute worker (localization and the Navigator in their own process) and the jog
+dead-man through the daemon.
+
+- A tele-operated visit: jogs over the WebSocket and over POST /api/jog move the commanded
+  actuator target; when the operator stops sending, the target stops within the dead-man
+  time (plus the control step that notices it).
+- The worker is another process; killing it is a fault with the reason, acknowledge starts
+  a new one (the examination resumes from its path and goals); it dies with the daemon.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+from websockets.asyncio.client import connect
+
+from algorithms.navigator import SNAPSHOT_SCHEMA
+from algorithms.path import Path as NavPath
+from server.config import StationConfig
+from server.daemon.station import Station
+from server.daemon.storage import Storage
+from tests.daemon.harness import OPERATOR, act, config, running, served, until
+
+
+def _seed_examination(cfg: StationConfig) -> int:
+    """An examination the daemon stopped under, with a path along the short tube's axis and
+    one goal: the daemon resumes it in state goals (no insertion needed for a withdrawal)."""
+    knots = np.array([[-0.030, 0.0, 0.090], [-0.005, 0.0, 0.090], [0.020, 0.0, 0.090]])
+    path = NavPath(knots)
+    directory = cfg.storage.directory
+    directory.mkdir(parents=True, exist_ok=True)
+    storage = Storage(directory / "capnav.sqlite3")
+    exam = storage.create_examination([1.0, 0.0, 0.0])
+    point = [float(x) for x in path.point(0.5)]
+    storage.save_snapshot(
+        exam,
+        {
+            "schema": SNAPSHOT_SCHEMA,
+            "phase": "goals",
+            "path": path.to_dict(),
+            "goals": [{"s": 0.5, "point_m": point, "name": "mid"}],
+        },
+    )
+    storage.save_goals(exam, [{"id": 0, "s": 0.5, "point_m": point, "name": "mid"}])
+    storage.close()
+    return exam
+
+
+def _goal_center(station: Station) -> np.ndarray | None:
+    goal = station.arm_goal
+    return None if goal is None else np.asarray(goal.center_m, float).copy()
+
+
+Sample = tuple[float, str, np.ndarray | None]
+"""(the time and mode of the Navigator step that made the arm goal, the goal's magnet centre)"""
+
+
+async def _watch_goal(station: Station, samples: list[Sample], stop: asyncio.Event) -> None:
+    while not stop.is_set():
+        step = station.last_step
+        if step is not None:
+            samples.append((step.t_s, step.mode, _goal_center(station)))
+        await asyncio.sleep(0.005)
+
+
+_STEPS_AFTER = 10
+"""Tele-operation steps watched after the dead-man time (0.5 s at the 20 Hz control rate)."""
+
+
+def _teleop_steps_after(samples: list[Sample], t_s: float) -> int:
+    """Distinct tele-operation steps at or after ``t_s`` (localization may hold some)."""
+    return len({t for t, mode, _ in samples if t >= t_s and mode == "teleop"})
+
+
+def _check_deadman(
+    samples: list[Sample],
+    start_m: np.ndarray,
+    t_jogs_started: float,
+    t_last_issue: float,
+    jogging_s: float,
+    deadman_s: float,
+) -> None:
+    """The commanded target moved while jogs came, and not once after the dead-man time.
+
+    ``t_last_issue`` is at or after the daemon stamped the last jog, so a tele-operation
+    step at or after ``t_last_issue + deadman_s`` is past that jog's end: its target is the
+    held one, and so is every later step's. (Only a tele-operation step updates the jog
+    mapper: while localization is lost the Navigator holds, and the first step after it
+    catches up the motion the jog had left before its end.)
+    """
+    moving = [c for t, _, c in samples if t_jogs_started <= t <= t_last_issue and c is not None]
+    assert moving, "no commanded target while jogging"
+    first = next(
+        (
+            k
+            for k, (t, mode, _) in enumerate(samples)
+            if t >= t_last_issue + deadman_s and mode == "teleop"
+        ),
+        None,
+    )
+    assert first is not None, "no tele-operation step after the dead-man time"
+    after = [c for _, _, c in samples[first:] if c is not None]
+    assert _teleop_steps_after(samples, t_last_issue + deadman_s) >= _STEPS_AFTER
+    assert after, "no commanded target after the dead-man time"
+    travelled = float(np.linalg.norm(after[0] - start_m))
+    # That the jogs moved it at all (a tenth of speed x time: far above the held target's
+    # zero motion); how far a jog goes is the teleop mapper's business (tests/test_teleop).
+    assert travelled > 0.1 * 0.003 * jogging_s, (
+        f"the jogs moved the target only {travelled * 1e3:.2f} mm in {jogging_s:.2f} s"
+    )
+    drift = max(float(np.linalg.norm(c - after[0])) for c in after)
+    # The held target is the same point every step (no estimate enters it).
+    assert drift < 1e-9, f"the target moved {drift * 1e3:.4f} mm after the dead-man time"
+
+
+@pytest.mark.asyncio
+@pytest.mark.timeout(60)
+async def test_the_jog_deadman_stops_the_target_over_websocket_and_rest(tmp_path: Path) -> None:
+    cfg = config(tmp_path)
+    _seed_examination(cfg)
+    deadman = cfg.safety.jog_deadman_s
+    async with (
+        served(cfg) as (address, station),
+        httpx.AsyncClient(base_url=f"http://{address}", headers=OPERATOR) as http,
+        connect(f"ws://{address}/ws?token=capnav-operator") as ws,
+    ):
+        assert (await http.post("/api/lease")).status_code == 200
+        r = await http.post("/api/workflow/calibrate")
+        assert r.status_code == 200, r.text
+        assert (await http.get("/api/status")).json()["state"] == "goals"
+        await until(lambda: station._usable_estimate() is not None, 20.0, "a usable estimate")
+        r = await http.post("/api/workflow/start_withdrawal", json={"method": "teleop"})
+        assert r.status_code == 200, r.text
+        await until(
+            lambda: (
+                station.workflow.navigator is not None
+                and station.workflow.navigator.current_visit == 0
+            ),
+            10.0,
+            "the tele-operated visit to start",
+        )
+        inbox: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
+
+        async def read() -> None:
+            # Every message is read (telemetry too): a client that stops reading fills its
+            # queue and then cannot see the server's close frame (a 10 s close timeout).
+            async for text in ws:
+                inbox.put_nowait(json.loads(text))
+
+        reader = asyncio.create_task(read())
+        samples: list[Sample] = []
+        stop = asyncio.Event()
+        watcher = asyncio.create_task(_watch_goal(station, samples, stop))
+
+        async def jog_ws(k: int) -> None:
+            message = {
+                "type": "jog",
+                "id": k,
+                "direction": "up",
+                "speed_m_s": 0.003,
+                "duration_s": 0.5,
+            }
+            await ws.send(json.dumps(message))
+            while True:
+                reply = await asyncio.wait_for(inbox.get(), 5.0)
+                if reply["type"] == "result" and reply["id"] == k:
+                    assert reply["ok"], reply["detail"]
+                    return
+
+        async def jog_rest(k: int) -> None:
+            body = {"direction": "up", "speed_m_s": 0.003, "duration_s": 0.5}
+            r = await http.post("/api/jog", json=body)
+            assert r.status_code == 200, r.text
+            assert r.json()["accepted"] is True
+
+        for send in (jog_ws, jog_rest):
+            view = station.actuator_view()
+            assert view is not None
+            start = np.asarray(view["position_m"], float)
+            t_started = station.clock.now()
+            for k in range(6):  # resent every 0.1 s of real time (0.15 s simulated)
+                await send(k + 1)
+                # The reply comes after the daemon stamped the jog: an upper bound.
+                t_last = station.clock.now()
+                await asyncio.sleep(0.1)
+            t_end = t_last + deadman
+
+            def quiet(t: float = t_end) -> bool:
+                return _teleop_steps_after(samples, t) >= _STEPS_AFTER
+
+            await until(quiet, 20.0, f"{_STEPS_AFTER} tele-operation steps after the dead-man")
+            _check_deadman(samples, start, t_started, t_last, t_last - t_started, deadman)
+            assert station.workflow.latch is None, station.workflow.latch
+        stop.set()
+        await watcher
+        await ws.close()
+        await reader
+
+
+def _worker_pid(station: Station) -> int:
+    process = station.compute.process
+    assert process is not None and process.pid is not None
+    return int(process.pid)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+@pytest.mark.asyncio
+@pytest.mark.timeout(60)
+async def test_a_dead_compute_worker_is_a_fault_and_the_worker_dies_with_the_daemon(
+    tmp_path: Path,
+) -> None:
+    cfg = config(tmp_path)
+    async with running(cfg) as (client, station):
+        pid = _worker_pid(station)
+        assert pid != os.getpid(), "localization and the Navigator run in another process"
+        await client.post("/api/lease", headers=OPERATOR)
+        await act(client, "calibrate")
+        assert (await act(client, "start_insertion")).status_code == 200
+        await until(lambda: station.estimate is not None, 20.0, "an estimate from the worker")
+        os.kill(pid, signal.SIGKILL)
+        await until(lambda: station.workflow.latch is not None, 5.0, "the fault")
+        status: dict[str, Any] = (await client.get("/api/status", headers=OPERATOR)).json()
+        assert status["state"] == "fault"
+        assert "compute worker died" in status["fault"]["reason"]
+        assert station.arm_goal is None and station.stopped
+        # Acknowledge: a new worker; the insertion had no path, so the station is ready.
+        r = await act(client, "acknowledge")
+        assert r.status_code == 200, r.text
+        new_pid = _worker_pid(station)
+        assert new_pid != pid and _alive(new_pid)
+        assert (await client.get("/api/status", headers=OPERATOR)).json()["state"] == "ready"
+        t_ack = station.clock.now()
+        await until(
+            lambda: station.estimate is not None and station.estimate.t_s > t_ack,
+            20.0,
+            "localization from the new worker",
+        )
+        assert (await act(client, "start_insertion")).status_code == 200
+    await until(lambda: not _alive(new_pid), 5.0, "the worker to end with the daemon")
