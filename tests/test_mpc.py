@@ -7,6 +7,8 @@ server.commands.bench_mpc.plant_step), to goals 50 mm along a line and an arc.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -19,9 +21,19 @@ ACCURACY_M = 1e-3
 """The brief's goal accuracy (the paper's TF figures are about 2 mm)."""
 
 
+RESCUE_WALL_TIME_S = 2.0
+"""The rescue solver's wall-time cap in these tests. The default (50 ms) is a real-time
+safeguard of the control loop; these tests check the optimisation, and a loaded test host
+must not turn a converging rescue into a failure."""
+
+
+def _config(**changes: Any) -> MPCConfig:
+    return MPCConfig(rescue_time_limit_s=RESCUE_WALL_TIME_S, **changes)
+
+
 @pytest.fixture(scope="module")
 def mpc() -> RobustMPC:
-    return RobustMPC()
+    return RobustMPC(_config())
 
 
 def _line(length_m: float = 0.05) -> StraightPath:
@@ -48,7 +60,7 @@ def test_default_meets_the_size_targets(mpc: RobustMPC) -> None:
 def test_first_force_is_shared_by_all_scenarios(solver: str) -> None:
     """Non-anticipativity, read off the returned plans. The later forces must differ (the
     scenarios do plan differently), or the check would be empty."""
-    cfg = MPCConfig(solver=solver, rescue_solver=None)
+    cfg = _config(solver=solver, rescue_solver=None)
     controller = RobustMPC(cfg)
     path = _line()
     pref, vref = horizon_reference(path, 0.0, 1.0, cfg.horizon, cfg.dt_s)
@@ -143,9 +155,9 @@ def test_robust_overshoots_less_than_nominal_at_low_friction() -> None:
     end (0.5 µ_nom): the nominal MPC pushes as if µ_nom held, the capsule lurches past the
     goal and keeps oscillating; the robust one plans for the low scenario and arrives."""
     nominal, nominal_spread = _overshoot(
-        MPCConfig(friction_smoothing_m_s=0.001, solver="ipopt", friction_scales=(1.0,)), 0.5
+        _config(friction_smoothing_m_s=0.001, solver="ipopt", friction_scales=(1.0,)), 0.5
     )
-    robust, robust_spread = _overshoot(MPCConfig(friction_smoothing_m_s=0.001, solver="ipopt"), 0.5)
+    robust, robust_spread = _overshoot(_config(friction_smoothing_m_s=0.001, solver="ipopt"), 0.5)
     assert nominal > ACCURACY_M and nominal_spread > ACCURACY_M
     assert robust < 0.1 * ACCURACY_M and robust_spread < 0.1 * ACCURACY_M
 
@@ -153,8 +165,8 @@ def test_robust_overshoots_less_than_nominal_at_low_friction() -> None:
 def test_rolling_friction_leaves_no_overshoot_to_remove() -> None:
     """The honest counterpart: at the default (RRMA, ε = 25 mm/s) the friction is
     viscous-like and neither controller overshoots by more than a tenth of the target."""
-    nominal, _ = _overshoot(MPCConfig(friction_scales=(1.0,)), 0.5)
-    robust, _ = _overshoot(MPCConfig(), 0.5)
+    nominal, _ = _overshoot(_config(friction_scales=(1.0,)), 0.5)
+    robust, _ = _overshoot(_config(), 0.5)
     assert nominal < 0.1 * ACCURACY_M
     assert robust < 0.1 * ACCURACY_M
 
@@ -164,7 +176,7 @@ def test_warm_start_reduces_iterations() -> None:
     reset, with the same previous force), by ipopt. (The default Gauss–Newton SQP converges
     in about 2 iterations either way, from a start that satisfies the dynamics; warm, its QPs
     start from the last active set instead: see the module docstring.)"""
-    mpc = RobustMPC(MPCConfig(solver="ipopt"))
+    mpc = RobustMPC(_config(solver="ipopt"))
     cfg = mpc.config
     path = _arc()
     start = path.point(0.0) + np.array([0.0, 0.0, 0.002])
@@ -206,7 +218,7 @@ def test_solver_failure_returns_a_flagged_fallback(
 def test_push_scenarios_branch_the_tree() -> None:
     """Friction × push: 3 × 3 scenarios; under one shared first force, a push along the
     direction of travel is predicted to carry the capsule further, one against it less."""
-    cfg = MPCConfig(friction_scales=(0.5, 1.0, 2.0), disturbance_N=(-0.005, 0.0, 0.005))
+    cfg = _config(friction_scales=(0.5, 1.0, 2.0), disturbance_N=(-0.005, 0.0, 0.005))
     controller = RobustMPC(cfg)
     assert controller.scenario_count == 9
     path = _line()
