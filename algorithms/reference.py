@@ -141,7 +141,7 @@ def horizon_reference(
     sign = 1.0 if s_goal >= s_now else -1.0
     to_go = abs(s_goal - s_now) * length
     times: FloatArray = dt_s * np.arange(horizon + 1, dtype=np.float64)
-    travelled, speed = _profile(times, to_go, cruise_speed_m_s, decel_m_s2)
+    travelled, speed = speed_profile(times, to_go, cruise_speed_m_s, decel_m_s2)
     s = s_now + sign * travelled / length
     # Clamp the last rounding error so the reference never passes the goal.
     s = np.clip(s, min(s_now, s_goal), max(s_now, s_goal))
@@ -168,7 +168,7 @@ def horizon_reference(
     return positions, velocities
 
 
-def _profile(
+def speed_profile(
     times: FloatArray, distance: float, cruise: float, decel: float
 ) -> tuple[FloatArray, FloatArray]:
     """Distance travelled and speed at ``times`` on the cruise-then-brake profile.

@@ -3,10 +3,15 @@
 **Table II (tracking).** The desired trajectory is "manually specified" in the paper; here it is
 the tube's centreline lowered by the lumen's clearance (where a capsule resting on the wall has
 its centre: the radius of the lumen less the capsule's), written down by someone who knows
-the phantom. The capsule starts at the entry; trajectory following (with the method's
-actuation) takes it to ``TRACKING_GOAL_S`` of the trajectory. Scores (truth): the tracking
-error, the mean distance of the true capsule centre to the desired trajectory while
-following it; success, that the follower settled on the goal within the time limit.
+the phantom. The desired *trajectory* is that path in time: from the start, the cruise-then-
+brake profile of :mod:`algorithms.reference` at trajectory following's cruise speed and
+deceleration, to ``TRACKING_GOAL_S`` of it. The capsule starts at the entry; trajectory
+following (with the method's actuation) takes it there. Scores (truth): the tracking error,
+the mean distance of the true capsule centre to where the desired trajectory is at that time
+(the distance to the path alone would be ≈ 0 in a lumen that holds the capsule on it, and in
+a collapsed colon exactly 0), sampled until the follower stops; success, that the run ends
+with the goal inside the capsule's body (within half its length along the lumen: the capsule
+was taken to the goal), before the time limit.
 
 **Table III (navigation).** One examination per trial: the Navigator's insertion (AP under
 RRMA) until the far end, the path from the estimates, the scenario's goals, then withdrawal
@@ -35,6 +40,7 @@ from algorithms.mpc import RobustMPC
 from algorithms.navigator import Navigator, NavigatorPhase, WithdrawalMethod
 from algorithms.operator_model import SimulatedOperator
 from algorithms.path import Path, path_from_points
+from algorithms.reference import speed_profile
 from algorithms.trajectory_following import TrajectoryFollower, mpc_config_for
 from server.evaluation.closed_loop import insert, navigator_config_for
 from server.evaluation.lockstep import LockStepStation
@@ -120,6 +126,16 @@ def run_tracking(
     limit = time_limit_s or time_limit_for(TRACKING_GOAL_S * path.length_m)
     distances: list[float] = []
     state = _TrackingState()
+    s_start = path.closest(station.true_position())[0]
+    t_start = station.t_s
+    to_go = (TRACKING_GOAL_S - s_start) * path.length_m
+    settings = nav_cfg.follower
+
+    def desired_point(t_s: float) -> FloatArray:
+        travelled, _ = speed_profile(
+            np.array([t_s - t_start]), to_go, settings.cruise_speed_m_s, settings.decel_m_s2
+        )
+        return np.asarray(path.point(s_start + float(travelled[0]) / path.length_m))
 
     def control(t_s: float, est: Estimate | None, center: FloatArray) -> ActuatorCommand | None:
         if est is None or not est.status.has_estimate:
@@ -131,21 +147,23 @@ def run_tracking(
         if step.solved and not step.mpc_success:
             state.failures += 1
         if state.steps % _TRACK_EVERY == 0:
-            distances.append(path.closest(station.true_position())[1])
+            error = station.true_position() - desired_point(t_s)
+            distances.append(float(np.linalg.norm(error)))
         if step.done:
             state.done, state.reason = True, step.reason
         return step.command
 
-    s_start = path.closest(station.true_position())[0]
     station.run(control, lambda: state.done, station.t_s + limit)
     final = station.true_position()
     s_end = path.closest(final)[0]
+    half_length = 0.5 * scenario.physics.capsule_length_mm * 1e-3
+    at_goal = abs(s_end - TRACKING_GOAL_S) * path.length_m <= half_length
     return TrackingResult(
         scenario=scenario.name,
         actuation=method.value,
         seed=seed,
         length_m=scenario.tube.length_m,
-        reached=state.reason == "settled",
+        reached=at_goal and state.reason != "time limit",
         reason=state.reason,
         time_s=station.t_s,
         tracking_error_m=float(np.mean(distances)) if distances else math.nan,
