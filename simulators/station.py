@@ -111,6 +111,17 @@ class SimStation:
             self.frames.append(frame)
             self._new_frame.set()
 
+    def current(self) -> float:
+        """Bring the world to the clock's present; the time its state is valid at, s.
+
+        A device's state is stamped with the instant it describes (a real arm or motor
+        reports its present pose): the world steps in physics steps and the background task
+        only every sensor period (later on a loaded host), so a state read between its runs
+        would otherwise describe an instant up to a period or more before the clock's now.
+        """
+        self.advance(self.clock.now())
+        return self.world.t_s
+
     async def next_frame(self, timeout_s: float) -> MagFrame:
         """The oldest queued frame, waiting up to ``timeout_s`` of real time for one."""
         while not self.frames:
@@ -272,10 +283,11 @@ class SimArmDevice(_SimDevice):
             raise DriverStateError("not connected", device=self.role)
         if "arm_disconnect" in self.station.faults:
             raise DriverConnectionError("link to the controller lost", device=self.role)
+        t_s = self.station.current()
         arm = self.station.world.arm
         stopped = "arm_protective_stop" in self.station.faults or arm.protective_stop
         return ArmState(
-            t_s=self.station.clock.now(),
+            t_s=t_s,
             tcp_position_base_m=arm.position_base,
             tcp_rotation_base=arm.rotation_base,
             protective_stop=stopped,
@@ -322,10 +334,11 @@ class SimRotatorDevice(_SimDevice):
         self._watch()
         if self._state is DeviceState.DISCONNECTED:
             raise DriverStateError("not connected", device=self.role)
+        t_s = self.station.current()
         motor = self.station.world.motor
         faulted = "motor_fault" in self.station.faults
         return RotatorState(
-            t_s=self.station.clock.now(),
+            t_s=t_s,
             angle_rad=motor.encoder_angle_rad(),
             speed_rad_s=motor.speed_rad_s,
             temperature_c=85.0 if faulted else 35.0,

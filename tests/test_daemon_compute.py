@@ -75,6 +75,27 @@ _STEPS_AFTER = 10
 """Tele-operation steps watched after the dead-man time (0.5 s at the 20 Hz control rate)."""
 
 
+def _in_force_s(sent: list[tuple[float, float]], duration_s: float, t_end_s: float) -> float:
+    """Simulated time, up to ``t_end_s``, during which a jog was surely in force.
+
+    Jog k was stamped somewhere in ``sent[k]`` = (clock before the send, clock at its
+    reply) and runs ``duration_s`` from its stamp, so it was in force over
+    [reply, before + duration] at least. On a loaded host the resends come late and leave
+    gaps: this is the jogging that actually happened, not the wall time the loop took.
+    The tele-operation mapper integrates a jog from one of its steps to the next, so the
+    whole of this time moves the target, however few steps ran in it.
+    """
+    windows = sorted((after, min(before + duration_s, t_end_s)) for before, after in sent)
+    total = 0.0
+    reach = -np.inf
+    for start, end in windows:
+        start = max(start, reach)
+        if end > start:
+            total += end - start
+            reach = end
+    return total
+
+
 def _teleop_steps_after(samples: list[Sample], t_s: float) -> int:
     """Distinct tele-operation steps at or after ``t_s`` (localization may hold some)."""
     return len({t for t, mode, _ in samples if t >= t_s and mode == "teleop"})
@@ -85,7 +106,7 @@ def _check_deadman(
     start_m: np.ndarray,
     t_jogs_started: float,
     t_last_issue: float,
-    jogging_s: float,
+    in_force_s: float,
     deadman_s: float,
 ) -> None:
     """The commanded target moved while jogs came, and not once after the dead-man time.
@@ -111,10 +132,11 @@ def _check_deadman(
     assert _teleop_steps_after(samples, t_last_issue + deadman_s) >= _STEPS_AFTER
     assert after, "no commanded target after the dead-man time"
     travelled = float(np.linalg.norm(after[0] - start_m))
-    # That the jogs moved it at all (a tenth of speed x time: far above the held target's
-    # zero motion); how far a jog goes is the teleop mapper's business (tests/test_teleop).
-    assert travelled > 0.1 * 0.003 * jogging_s, (
-        f"the jogs moved the target only {travelled * 1e3:.2f} mm in {jogging_s:.2f} s"
+    # That the jogs moved it at all (a tenth of speed x the time the jogs were surely in
+    # force: far above the held target's zero motion); how far a jog goes is the teleop
+    # mapper's business (tests/test_teleop).
+    assert travelled > 0.1 * 0.003 * in_force_s, (
+        f"the jogs moved the target only {travelled * 1e3:.2f} mm in {in_force_s:.2f} s of jogs"
     )
     drift = max(float(np.linalg.norm(c - after[0])) for c in after)
     # The held target is the same point every step (no estimate enters it).
@@ -186,18 +208,26 @@ async def test_the_jog_deadman_stops_the_target_over_websocket_and_rest(tmp_path
             assert view is not None
             start = np.asarray(view["position_m"], float)
             t_started = station.clock.now()
+            sent: list[tuple[float, float]] = []
             for k in range(6):  # resent every 0.1 s of real time (0.15 s simulated)
+                t_before = station.clock.now()
                 await send(k + 1)
                 # The reply comes after the daemon stamped the jog: an upper bound.
                 t_last = station.clock.now()
+                sent.append((t_before, t_last))
                 await asyncio.sleep(0.1)
             t_end = t_last + deadman
+            # The daemon caps a jog's duration at the dead-man time.
+            in_force = _in_force_s(sent, min(0.5, deadman), t_end)
+            # At least a control period of jogging, or the motion check below says little.
+            period = 1.0 / cfg.server.control_rate_hz
+            assert in_force >= period, f"the jogs were surely in force only {in_force:.3f} s"
 
             def quiet(t: float = t_end) -> bool:
                 return _teleop_steps_after(samples, t) >= _STEPS_AFTER
 
             await until(quiet, 20.0, f"{_STEPS_AFTER} tele-operation steps after the dead-man")
-            _check_deadman(samples, start, t_started, t_last, t_last - t_started, deadman)
+            _check_deadman(samples, start, t_started, t_last, in_force, deadman)
             assert station.workflow.latch is None, station.workflow.latch
         stop.set()
         await watcher

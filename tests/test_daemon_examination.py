@@ -67,7 +67,11 @@ async def test_a_whole_examination_over_http_and_websocket(tmp_path: Path) -> No
 
             await until(advanced, 40.0, "the insertion to cover 30 mm")
             true_x = float(station.devices.sim.world.capsule.state().position[0])  # type: ignore[union-attr]
-            assert true_x > start_x + 0.015, "the capsule itself moved forward"
+            est_x = float(station.estimate.position_m[0])  # type: ignore[union-attr]
+            assert true_x > start_x + 0.015, (
+                f"the capsule itself moved forward: true x {true_x * 1e3:.2f} mm, "
+                f"estimate {est_x * 1e3:.2f} mm, start {start_x * 1e3:.2f} mm"
+            )
             await action("finish_insertion")
             await action("generate_path")
             path = (await http.get("/api/path")).json()
