@@ -127,6 +127,12 @@ class TeleopSettings:
     rotate_while_holding: bool = False
     """[A] whether the actuator keeps rocking (RRMA) once the dead-man has expired. Off: a
     capsule that the operator stopped should stay put, and rocking without a drag can creep."""
+    max_catch_up_s: float = 0.1
+    """[A] longest stretch of a jog that one update may carry out. When updates stop (the
+    controller holds while the capsule is not localized) the jog's time passes unused rather
+    than being caught up at the next update: otherwise a late update would move the actuator
+    by the rest of the jog's window after the dead-man had expired (measured in the daemon:
+    0.6–2.7 mm). Two control periods at 20 Hz."""
 
     def __post_init__(self) -> None:
         if not 0.0 < self.max_speed_m_s <= MAX_JOG_SPEED_M_S:
@@ -137,6 +143,8 @@ class TeleopSettings:
             raise ValueError("min_distance_m must be positive and at most max_distance_m")
         if not 0.0 <= self.max_lead_angle_deg < 90.0:
             raise ValueError("max_lead_angle_deg must be in [0, 90)")
+        if not (math.isfinite(self.max_catch_up_s) and self.max_catch_up_s > 0.0):
+            raise ValueError("max_catch_up_s must be a positive number of seconds")
 
 
 @dataclass(frozen=True)
@@ -292,6 +300,8 @@ class JogMapper:
             return None
 
         last = t_s if self._last_t_s is None else self._last_t_s
+        # Time the mapper was not updated is not caught up (``max_catch_up_s``).
+        last = max(last, t_s - self.settings.max_catch_up_s)
         moved = False
         # Each command moves from max(last, issued) until min(now, its end, the next issue).
         while True:

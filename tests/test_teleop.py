@@ -192,10 +192,13 @@ def test_a_stuck_capsule_caps_the_lean() -> None:
     mapper = JogMapper(settings)
     actuator = ABOVE.copy()
     target = None
-    for k in range(100):  # 50 s at 5 mm/s would be 25 cm; the capsule never moves
-        t = 0.5 * k
-        mapper.submit(JogCommand("forward", 0.005, 0.5, t))
-        target = mapper.update(t + 0.5, CAPSULE, HEADING, actuator)
+    # 50 s at 5 mm/s would be 25 cm; the capsule never moves. A jog every 0.5 s, updates at
+    # the control rate (20 Hz: a late update does not catch a jog up, max_catch_up_s).
+    for k in range(1000):
+        t = 0.05 * k
+        if k % 10 == 0:
+            mapper.submit(JogCommand("forward", 0.005, 0.5, t))
+        target = mapper.update(t + 0.05, CAPSULE, HEADING, actuator)
         assert target is not None
         actuator = target.actuator_center
     assert target is not None
@@ -222,3 +225,25 @@ def test_a_jog_from_rest_starts_where_the_actuator_is() -> None:
     step = mapper.update(0.01, CAPSULE, HEADING, first.actuator_center)
     assert step is not None
     assert np.linalg.norm(step.actuator_center - actuator) < 0.005 * 0.01 * 1.01
+
+
+def test_a_late_update_does_not_catch_a_jog_up_past_the_deadman() -> None:
+    # The controller stopped updating (the capsule was not localized) while a jog ran; the
+    # first update after its end must not carry out the rest of it.
+    mapper = JogMapper()
+    speed = 0.002
+    mapper.submit(JogCommand("forward", speed, 0.5, 0.0))
+    before = mapper.update(0.05, CAPSULE, HEADING, ABOVE)
+    assert before is not None
+    after = mapper.update(2.0, CAPSULE, HEADING, before.actuator_center)
+    assert after is not None and after.deadman_expired
+    np.testing.assert_allclose(after.actuator_center, before.actuator_center, atol=1e-12)
+    # Within the catch-up window the motion is carried out as before.
+    mapper = JogMapper()
+    mapper.submit(JogCommand("forward", speed, 0.5, 0.0))
+    start = mapper.update(0.0, CAPSULE, HEADING, ABOVE)
+    moved = mapper.update(0.08, CAPSULE, HEADING, ABOVE)
+    assert start is not None and moved is not None
+    np.testing.assert_allclose(
+        _lead_offset(moved) - _lead_offset(start), 0.08 * speed * HEADING, atol=1e-12
+    )
