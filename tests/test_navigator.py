@@ -208,3 +208,32 @@ def test_a_whole_short_examination_runs_closed_loop_in_seconds() -> None:
     assert tf.repeatability_m is not None and tf.repeatability_m < 0.003
     bap = result.withdrawals["backward-ap"]
     assert bap.complete and len(bap.visits) == 3
+
+
+def _heading_estimate(t: float, x: float, heading: np.ndarray) -> Estimate:
+    est = _estimate(t, np.array([x, 0.0, 0.09]), np.array([-0.005, 0.0, 0.0]))
+    return Estimate(**{**est.__dict__, "heading": heading})
+
+
+def test_backward_ap_stops_only_near_the_goal_once_it_is_passed() -> None:
+    nav = _inserted_navigator()
+    nav.generate_path()
+    nav.set_goals([0.5])  # at x = 0 on the straight recorded path
+    goal_x = float(nav.goals[0].point_m[0])
+    nav.start_withdrawal(20.0, "backward-ap")
+    # Far from the goal with the capsule's axis across the lumen (as in a U-turn): the goal is
+    # "behind" the travel direction, but 40 mm away; backward AP must keep going.
+    across = np.array([0.0, 1.0, 0.0])
+    t = 20.0
+    for x in (0.045, 0.04):
+        step = nav.step(t, _heading_estimate(t, goal_x + x, across))
+        t += 0.05
+        assert step.mode == "backward-ap" and not nav.results
+    # Along the lumen again, it comes to 3 mm of the goal, then goes 4.5 mm past: passed.
+    along = np.array([1.0, 0.0, 0.0])
+    for x in (0.02, 0.006, 0.003, -0.0045):
+        nav.step(t, _heading_estimate(t, goal_x + x, along))
+        t += 0.05
+    [result] = nav.results
+    assert result.reason == "passed-goal"
+    assert result.error_m == pytest.approx(0.0045, abs=1e-3)
