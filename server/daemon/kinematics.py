@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from algorithms.actuation import nearest_turn
-from algorithms.actuation_force import ActuatorCommand
+from algorithms.actuation_force import ActuatorCommand, reversed_shaft
 from server.config import GeometryConfig
 from simulators.actuator import ActuatorKinematics, MagnetPose
 from simulators.parameters import ArmParams, PhysicsParams, SensorParams
@@ -95,28 +95,31 @@ class ActuatorMapping:
             position, rotation, np.asarray(center_m, float), np.asarray(spin_axis, float)
         )
 
-    @staticmethod
-    def shaft_sign(command: ActuatorCommand, current_axis: FloatArray | None) -> int:
-        """+1, or −1 when the commanded shaft points away from the present one.
+    def served(
+        self, command: ActuatorCommand, current_rotation_base: FloatArray | None
+    ) -> ActuatorCommand:
+        """``command`` with its shaft the way round the arm holds it now.
 
-        A magnet turned by ψ about the axis a is the magnet turned by −ψ about −a, so a
-        command can be served with the shaft either way; the arm keeps the way it has instead
-        of turning the wrist half a turn (which swings the magnet through the patient's
-        space while it turns).
+        A magnet turned by ψ about ω̂ is the magnet turned by −ψ about −ω̂
+        (:func:`~algorithms.actuation_force.reversed_shaft`), so a command can be served with
+        the shaft either way; the arm keeps the way it has instead of turning the tool over
+        (the magnet, out on the shaft, would swing through the patient's space). The present
+        shaft is the flange z axis taken into the world frame (the base is yawed).
         """
-        if current_axis is None:
-            return 1
-        return -1 if float(np.dot(command.spin_axis, current_axis)) < 0.0 else 1
+        if current_rotation_base is None:
+            return command
+        shaft = self.kinematics.shaft_world(current_rotation_base)
+        if float(shaft @ np.asarray(command.spin_axis, float)) < 0.0:
+            return reversed_shaft(command)
+        return command
 
     def motor_target(
         self,
         command: ActuatorCommand,
         flange_rotation_base: FloatArray,
         encoder_rad: float,
-        sign: int = 1,
     ) -> MotorTarget:
-        """The motor command for ``command`` with the flange at ``flange_rotation_base`` and
-        the shaft along ``sign`` × the commanded axis.
+        """The motor command for ``command`` with the flange at ``flange_rotation_base``.
 
         Position targets are relative to the swing centre: the centre direction becomes a
         motor angle kept on the turn of the previous centre (not of the encoder, which swings
@@ -124,15 +127,13 @@ class ActuatorMapping:
         """
         if command.motor_mode == "speed":
             self._psi0 = None
-            return MotorTarget(
-                "speed", sign * float(command.motor_target), self.max_motor_speed_rad_s
-            )
+            return MotorTarget("speed", float(command.motor_target), self.max_motor_speed_rad_s)
         psi0 = self.kinematics.motor_angle_for(flange_rotation_base, command.moment_center_dir)
         reference = self._psi0 if self._psi0 is not None else encoder_rad
         self._psi0 = float(nearest_turn(psi0, reference))
         return MotorTarget(
             "position",
-            self._psi0 + sign * float(command.motor_target),
+            self._psi0 + float(command.motor_target),
             self.max_motor_speed_rad_s,
         )
 

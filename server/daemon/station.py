@@ -475,11 +475,9 @@ class Station:
         if command is None or self.workflow.latch is not None:
             return
         reference = self.arm_state.tcp_rotation_base if self.arm_state is not None else None
-        sign = self.mapping.shaft_sign(command, None if reference is None else reference[:, 2])
+        command = self.mapping.served(command, reference)
         try:
-            target = self.mapping.arm_target(
-                command.center_m, sign * np.asarray(command.spin_axis, float), reference
-            )
+            target = self.mapping.arm_target(command.center_m, command.spin_axis, reference)
         except ValueError as error:
             self._reject(step, f"no flange pose for the command: {error}")
             return
@@ -492,7 +490,7 @@ class Station:
             self.hold_reason = None
         encoder = self.motor_state.angle_rad if self.motor_state is not None else 0.0
         try:
-            motor = self.mapping.motor_target(command, target.rotation_base, encoder, sign)
+            motor = self.mapping.motor_target(command, target.rotation_base, encoder)
         except ValueError as error:
             self._reject(step, f"no motor angle for the command: {error}")
             return

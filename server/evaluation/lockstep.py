@@ -23,11 +23,11 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from algorithms.actuation import nearest_turn
-from algorithms.actuation_force import ActuatorCommand, reversed_shaft
+from algorithms.actuation_force import ActuatorCommand
 from algorithms.localization import Tracker
 from algorithms.localization.report_history import ActuatorReportHistory
 from algorithms.localization.types import Estimate
+from server.daemon.kinematics import ActuatorMapping
 from server.station_model import array_model_for
 from simulators.environments import Scenario
 from simulators.world import Actuation, World
@@ -45,33 +45,29 @@ Controller = Callable[[float, Estimate | None, FloatArray], ActuatorCommand | No
 
 
 class _ActuatorLink:
-    """Turns actuator commands into arm and motor commands, from reported angles only."""
+    """Turns actuator commands into arm and motor commands, from reported angles only, with
+    the daemon's mapping (:class:`server.daemon.kinematics.ActuatorMapping`)."""
 
     def __init__(self, world: World) -> None:
         self.world = world
-        self._psi0: float | None = None
+        self._mapping = ActuatorMapping(
+            world.kinematics, math.radians(world.motor_params.max_speed_dps)
+        )
 
     def send(self, command: ActuatorCommand) -> None:
         world = self.world
-        # Keep the shaft the way round the arm holds it (reversed_shaft: the same actuation).
-        if float(world.kinematics.shaft_world(world.arm.rotation_base) @ command.spin_axis) < 0:
-            command = reversed_shaft(command)
-        flange_position, flange_rotation = world.kinematics.flange_for(
+        command = self._mapping.served(command, world.arm.rotation_base)
+        target = self._mapping.arm_target(
             command.center_m, command.spin_axis, world.arm.rotation_base
         )
-        world.arm.servo_l(flange_position, flange_rotation)
-        max_speed = math.radians(world.motor_params.max_speed_dps)
-        if command.motor_mode == "speed":
-            world.motor.command_speed(command.motor_target)
-            self._psi0 = None
-            return
-        # The position target is relative to the swing centre (psi0 = 0 in the strategy):
-        # turn the centre direction into a motor angle, kept on the turn of the previous
-        # centre (not of the encoder, which swings ±A about it) so the centre never jumps.
-        psi0 = world.kinematics.motor_angle_for(flange_rotation, command.moment_center_dir)
-        reference = self._psi0 if self._psi0 is not None else world.motor.encoder_angle_rad()
-        self._psi0 = nearest_turn(psi0, reference)
-        world.motor.command_position(self._psi0 + command.motor_target, max_speed)
+        world.arm.servo_l(target.position_base_m, target.rotation_base)
+        motor = self._mapping.motor_target(
+            command, target.rotation_base, world.motor.encoder_angle_rad()
+        )
+        if motor.mode == "speed":
+            world.motor.command_speed(motor.value)
+        else:
+            world.motor.command_position(motor.value, motor.max_speed_rad_s)
 
 
 class LockStepStation:
