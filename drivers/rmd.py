@@ -53,7 +53,7 @@ from typing import Final
 import can
 
 from drivers import rmd_protocol as rp
-from drivers.clock import Clock, RealClock
+from drivers.clock import Clock, RealClock, perf_seconds
 from drivers.errors import (
     DeviceFaultError,
     DriverConnectionError,
@@ -73,6 +73,12 @@ it bounds how long :meth:`RMDMotor.disconnect` waits for the thread to end."""
 _SEND_TIMEOUT_S: Final = 0.005
 """Longest a ``send`` may block on a full transmit queue before it counts as a bus failure
 (an RMD frame takes 0.13 ms on the wire at 1 Mbit/s)."""
+_HOST_STALL_S: Final = 0.01
+"""A reply deadline that fires this much later than it was due (real s) says the host, not the
+motor, was away: the process was descheduled or its event loop held up (measured here: a
+C loop spinning on the clock sees 50 ms gaps on a 2-vCPU virtual machine). The reply may be
+waiting in the socket; the driver waits one more ``reply_timeout_s`` before it blames the
+motor."""
 _SETTLE_LIMIT_S: Final = 1.0
 """At disconnect, how long to wait for the shaft to stop after 0x81 before torque off."""
 _SETTLE_POLL_S: Final = 0.01
@@ -571,10 +577,19 @@ class RMDMotor:
         await self._motion(request)
 
     async def stop(self) -> None:
-        """Stop and hold (0x81). Allowed in every state but DISCONNECTED."""
+        """Stop and hold (0x81). Allowed in every state but DISCONNECTED.
+
+        The stop does not queue behind a request that is waiting for its reply: its frame goes
+        on the bus at once (its reply is then skipped by that request), and it is sent again,
+        in turn, to see the motor answer it. Stopping twice is stopping.
+        """
         self._require_connected()
         self._moving = False
-        await self._exchange(rp.encode_simple(rp.Command.MOTOR_STOP))
+        request = rp.encode_simple(rp.Command.MOTOR_STOP)
+        if self._lock.locked():
+            self._abandoned.add(request[0])
+            self._send(request)
+        await self._exchange(request)
 
     async def off(self) -> None:
         """Torque off (0x80): the shaft coasts. Allowed in every state but DISCONNECTED."""
@@ -630,25 +645,23 @@ class RMDMotor:
         self._drain()
         command = request[0]
         self._send(request)
+        sent_at = perf_seconds()
         answered = False
         try:
-            async with asyncio.timeout(self.reply_timeout_s):
-                while True:
-                    data = self._screen(await reader.get_message(), command)
-                    if data is None:
-                        continue
-                    if data[0] == command:
-                        answered = True
-                        break
-                    if data[0] in self._abandoned:
-                        self._abandoned.discard(data[0])  # a late reply to an earlier request
-                        continue
-                    answered = True  # the motor did answer, just not this
-                    raise DriverProtocolError(
-                        f"reply to 0x{command:02X} from {self._where()} carried command byte "
-                        f"0x{data[0]:02X}",
-                        self._device,
-                    )
+            try:
+                data = await self._reply_within(reader, command, self.reply_timeout_s)
+            except TimeoutError:
+                if perf_seconds() - sent_at < self.reply_timeout_s + _HOST_STALL_S:
+                    raise
+                log.info("%s: the host stalled past a reply deadline", self._where())
+                data = await self._reply_within(reader, command, self.reply_timeout_s)
+            answered = True
+            if data[0] != command:  # the motor did answer, just not this
+                raise DriverProtocolError(
+                    f"reply to 0x{command:02X} from {self._where()} carried command byte "
+                    f"0x{data[0]:02X}",
+                    self._device,
+                )
         except TimeoutError:
             errors = self._take_frame_errors()
             message = (
@@ -671,6 +684,19 @@ class RMDMotor:
                 "echoed the command"
             )
         return data
+
+    async def _reply_within(self, reader: _Reader, command: int, timeout_s: float) -> bytes:
+        """The motor's next reply (to ``command``, or to another request), skipping late
+        replies to abandoned requests; TimeoutError after ``timeout_s`` (real s)."""
+        async with asyncio.timeout(timeout_s):
+            while True:
+                data = self._screen(await reader.get_message(), command)
+                if data is None:
+                    continue
+                if data[0] != command and data[0] in self._abandoned:
+                    self._abandoned.discard(data[0])  # a late reply to an earlier request
+                    continue
+                return data
 
     def _send(self, request: bytes) -> None:
         bus = self._bus

@@ -419,6 +419,51 @@ async def test_v4_watchdog_is_armed_at_enable_and_disarmed_at_disable(
     assert rp.Command.COMM_WATCHDOG not in v1.commands()
 
 
+@GENERATIONS
+@pytest.mark.asyncio
+async def test_a_host_stall_past_a_reply_deadline_does_not_fault_a_healthy_motor(
+    rig_factory: RigFactory, generation: str
+) -> None:
+    timeout = 0.05
+    rig = await enabled(rig_factory, generation, reply_timeout_s=timeout)
+    reading = asyncio.create_task(rig.motor.read_state())
+    await asyncio.sleep(0)  # the request is on the bus; its reply deadline runs
+    rig.clock.wait_until(rig.clock.now() + 3 * timeout)  # the process is away: nothing is read
+    state = await reading
+    assert rig.motor.state is DeviceState.ENABLED, rig.motor.fault_reason
+    assert state.error_flags == 0
+    rig.sim.silent = True  # a motor that is really silent still faults, one deadline later
+    commanding = asyncio.create_task(rig.motor.command_speed(1.0))
+    await asyncio.sleep(0)
+    rig.clock.wait_until(rig.clock.now() + 3 * timeout)
+    with pytest.raises(DriverTimeoutError, match="no reply to 0xA2"):
+        await commanding
+    assert rig.motor.state is DeviceState.FAULT
+
+
+@GENERATIONS
+@pytest.mark.asyncio
+async def test_a_stop_does_not_wait_behind_a_request_in_flight(
+    rig_factory: RigFactory, generation: str
+) -> None:
+    rig = await enabled(rig_factory, generation, reply_timeout_s=0.1)
+    await rig.motor.command_speed(2.0)
+    rig.sim.silent = True  # the next request gets no reply: it holds the bus's turn
+    reading = asyncio.create_task(rig.motor.read_state())
+    await asyncio.sleep(0)
+    stopping = asyncio.create_task(rig.motor.stop())
+    await rig.wait(0.02)
+    # The stop's frame reached the motor while the read still waited for its reply.
+    assert not reading.done() and not stopping.done()
+    assert rig.commands()[-2:] == [0x9C, 0x81]
+    rig.sim.silent = False
+    with pytest.raises(DriverTimeoutError, match="no reply to 0x9C"):
+        await reading
+    await stopping  # sent again in turn, and answered
+    assert rig.commands()[-1] == 0x81
+    assert rig.sim.motor.mode == "stopped"
+
+
 @pytest.mark.asyncio
 async def test_v4_watchdog_cuts_the_output_when_the_host_freezes(
     rig_factory: RigFactory,
