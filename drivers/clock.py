@@ -38,6 +38,12 @@ class RealClock:
             await asyncio.sleep(0)
 
 
+def epoch_seconds() -> float:
+    """The wall clock, s since the epoch: what python-can stamps a frame with. Never for
+    control or deadlines (it steps when the host's time is set); for matching timestamps."""
+    return time.time()
+
+
 def perf_seconds() -> float:
     """A high-resolution wall-clock reading, for measuring how long work takes (benchmarks,
     solve times). Never for scheduling: that is what :class:`Clock` is for."""

@@ -48,6 +48,21 @@ class URArmConfig(_Strict):
 
 class SimRotatorConfig(_Strict):
     implementation: Literal["sim"] = "sim"
+    bus: Literal["none", "virtual"] = "none"
+    """``virtual``: the simulated motor is a simulated RMD-L on python-can's virtual bus,
+    driven by the real RMD driver, frame by frame (its e-stop is a 0x81 frame on that bus);
+    ``none``: the daemon calls the simulated motor directly."""
+    generation: Literal["v1", "v4"] = "v4"
+    """The protocol generation the simulated RMD-L speaks on the virtual bus."""
+    reply_timeout_s: float = Field(default=0.25, gt=0.0)
+    """The driver's reply timeout on the virtual bus (real s). Longer than the hardware's
+    0.05 s: the simulated drive answers from the daemon's own event loop, so its replies wait
+    behind the daemon's work (measured: 1.4 ms median, up to 94 ms under load), which a real
+    drive's do not."""
+    watchdog_ms: int = Field(default=200, ge=0, le=60_000)
+    """The simulated drive's communication watchdog (0xB3), as on the hardware."""
+    host_silence_s: float = Field(default=0.2, gt=0.0)
+    """The driver's host-side stop, as on the hardware."""
 
 
 class RMDRotatorConfig(_Strict):

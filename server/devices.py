@@ -6,7 +6,9 @@ The simulated devices share one :class:`~simulators.station.SimStation` on a pac
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import itertools
+import os
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +18,7 @@ from drivers.registry import implementation
 from server.config import (
     AK8963MagnetometersConfig,
     RMDRotatorConfig,
+    SimRotatorConfig,
     SimulationConfig,
     StationConfig,
     URArmConfig,
@@ -35,6 +38,9 @@ class StationDevices:
     magnetometers: MagnetometerArray
     clock: Clock
     sim: SimStation | None = None
+    peers: list[Any] = field(default_factory=list)
+    """Simulated peers on a bus (a :class:`~simulators.rmd_device.SimRMDDevice`), started
+    before the devices connect and closed after they disconnect."""
 
 
 def build_sim_station(simulation: SimulationConfig) -> SimStation:
@@ -70,15 +76,24 @@ def build_devices(config: StationConfig) -> StationDevices:
         )
     if "sim" in kinds:
         sim = build_sim_station(config.simulation)
+        peers: list[Any] = []
+        rotator_options = config.rotator
+        assert isinstance(rotator_options, SimRotatorConfig)
+        if rotator_options.bus == "virtual":
+            rotator, drive = build_rotator_on_virtual_bus(sim, rotator_options)
+            peers.append(drive)
+        else:
+            rotator = implementation("rotator", "sim")(sim)
         return StationDevices(
             arm=implementation("arm", "sim")(sim),
-            rotator=implementation("rotator", "sim")(sim),
+            rotator=rotator,
             magnetometers=implementation("magnetometers", "sim")(
                 sim,
                 frame_timeout_s=config.magnetometers.frame_timeout_s,  # type: ignore[union-attr]
             ),
             clock=sim.clock,
             sim=sim,
+            peers=peers,
         )
     clock = RealClock()
     return StationDevices(
@@ -87,6 +102,42 @@ def build_devices(config: StationConfig) -> StationDevices:
         magnetometers=build_magnetometers(config.magnetometers, clock),  # type: ignore[arg-type]
         clock=clock,
     )
+
+
+_bus_numbers = itertools.count()
+
+
+def build_rotator_on_virtual_bus(sim: SimStation, options: SimRotatorConfig) -> tuple[Any, Any]:
+    """The real RMD driver and a simulated RMD-L driving the world's motor, on a virtual bus.
+
+    The channel is unique to this process and station (python-can's virtual buses are
+    process-wide by channel name). Returns ``(driver, simulated drive)``; the drive must be
+    started (on the running loop) before the driver connects.
+    """
+    from simulators.rmd_device import SimRMDDevice
+
+    channel = f"capnav-sim-{os.getpid()}-{next(_bus_numbers)}"
+    drive = SimRMDDevice(
+        channel,
+        options.generation,
+        sim.clock,
+        params=sim.world.motor_params,
+        motor=sim.world.motor,
+        advance_to=sim.advance,
+    )
+    sim.motor_drive = drive
+    driver = build_rotator(
+        RMDRotatorConfig(
+            implementation="rmd",
+            interface="virtual",
+            channel=channel,
+            reply_timeout_s=options.reply_timeout_s,
+            watchdog_ms=options.watchdog_ms,
+            host_silence_s=options.host_silence_s,
+        ),
+        sim.clock,
+    )
+    return driver, drive
 
 
 def build_arm(options: URArmConfig, clock: Clock) -> Any:

@@ -23,6 +23,11 @@ Behaviour beyond the mechanics
 
 Time: with a free-running :class:`~simulators.clock.SimClock` the watchdog task, which sleeps
 on the clock, would drive virtual time; use real time or a paced clock (``pace=1.0`` in tests).
+
+In the simulated station (``[simulation] motor_bus = "virtual"``) the shaft is the world's
+motor (``motor=``) and the world moves it (``advance_to=``): the device only brings the world
+to each frame's arrival before it answers, so the drive, the magnet on its shaft and the
+capsule share one time line.
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ import asyncio
 import logging
 import math
 from collections import deque
+from collections.abc import Callable
 from typing import Final
 
 import can
@@ -78,6 +84,13 @@ class SimRMDDevice:
         Longest physics step while the shaft moves, s (the world's motor steps are 2–4 ms).
     request_log_size : int
         How many requests :attr:`requests` keeps.
+    motor : SimMotor, optional
+        The shaft to drive (the simulated world's); its own, from ``params`` and
+        ``initial_angle_rad``, when omitted.
+    advance_to : callable, optional
+        ``advance_to(t_s)`` moves whatever steps ``motor`` to ``t_s`` (the world, which
+        steps its motor with the rest of its physics); the device steps its own shaft when
+        omitted.
 
     Attributes
     ----------
@@ -109,6 +122,8 @@ class SimRMDDevice:
         model: str = "L90SIM",
         max_step_s: float = 0.001,
         request_log_size: int = 100_000,
+        motor: SimMotor | None = None,
+        advance_to: Callable[[float], None] | None = None,
     ) -> None:
         if generation not in rp.GENERATIONS:
             raise ValueError(f"generation: expected 'v1' or 'v4', got {generation!r}")
@@ -122,7 +137,8 @@ class SimRMDDevice:
         self.motor_id = motor_id
         self.interface = interface
         self.params = params if params is not None else MotorParams()
-        self.motor = SimMotor(self.params, initial_angle_rad)
+        self.motor = motor if motor is not None else SimMotor(self.params, initial_angle_rad)
+        self._advance_to = advance_to
         self.temperature_c = float(temperature_c)
         self.voltage_v = float(voltage_v)
         self.firmware_date = firmware_date
@@ -222,6 +238,11 @@ class SimRMDDevice:
         """The fault condition went away (V4 clears its flags by itself then)."""
         self._error_flags = 0
 
+    def cool_down(self, temperature_c: float = 35.0) -> None:
+        """The over-temperature went away: report ``temperature_c``, clear the flags."""
+        self.temperature_c = float(temperature_c)
+        self.clear_error_flags()
+
     def inject_over_temperature(self, temperature_c: float = 90.0) -> None:
         """Overheat: report ``temperature_c`` and the over-temperature bit."""
         self.temperature_c = float(temperature_c)
@@ -241,6 +262,10 @@ class SimRMDDevice:
     def _step_to(self, t: float) -> None:
         dt = t - self._t
         if dt <= 0.0:
+            return
+        if self._advance_to is not None:
+            self._advance_to(t)
+            self._t = t
             return
         motor = self.motor
         if motor.speed_rad_s == 0.0 and motor.mode in ("off", "stopped"):

@@ -18,7 +18,7 @@ import asyncio
 import contextlib
 import math
 from collections import deque
-from typing import Final
+from typing import TYPE_CHECKING, Final
 
 import numpy as np
 from numpy.typing import NDArray
@@ -34,6 +34,9 @@ from drivers.types import MagFrame, SensorFlag
 from simulators.clock import SimClock
 from simulators.environments import Scenario
 from simulators.world import Actuation, World
+
+if TYPE_CHECKING:
+    from simulators.rmd_device import SimRMDDevice
 
 FAULTS: Final = ("arm_disconnect", "arm_protective_stop", "motor_fault", "sensor_silence")
 """The faults :meth:`SimStation.inject` knows, besides ``"sensor_dead:<index>"``."""
@@ -75,6 +78,9 @@ class SimStation:
         self.dead_sensors: set[int] = set()
         self._new_frame = asyncio.Event()
         self._task: asyncio.Task[None] | None = None
+        self.motor_drive: SimRMDDevice | None = None
+        """The simulated RMD-L driving the world's motor on a virtual bus, if the station has
+        one (an injected motor fault is then reported by it, in its own frames)."""
         self.world.advance_to(clock.now(), frames=False)
 
     # ------------------------------------------------------------------ running
@@ -150,6 +156,8 @@ class SimStation:
             self.world.arm.stop()
         if fault == "motor_fault":
             self.world.motor.off()
+            if self.motor_drive is not None:
+                self.motor_drive.inject_over_temperature()
 
     def clear(self, fault: str | None = None) -> None:
         """Clear one injected fault, or all of them."""
@@ -160,6 +168,8 @@ class SimStation:
             self.dead_sensors.discard(_parse_index(fault, self.world.sensors.n_sensors))
         else:
             self.faults.discard(fault)
+        if self.motor_drive is not None and "motor_fault" not in self.faults:
+            self.motor_drive.cool_down()
 
 
 def _parse_index(fault: str, count: int) -> int:

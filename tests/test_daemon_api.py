@@ -5,11 +5,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import can
 import httpx
 import pytest
 
 from server.daemon.workflow import ACTIONS
-from tests.daemon.harness import OBSERVER, OPERATOR, act, config, running, until
+from tests.daemon.harness import BUS_ROTATOR, OBSERVER, OPERATOR, act, config, running, until
 
 # What each state allows, written out from the issue (an independent statement of the
 # state machine: the daemon's own list must agree with it).
@@ -172,3 +173,41 @@ async def test_estop_stops_the_motor_and_the_arm_at_once(tmp_path: Path) -> None
         assert station.workflow.state == "estop"
         assert sim.world.arm.target_position_base is None
         assert sim.world.motor.mode == "stopped"
+
+
+@pytest.mark.asyncio
+async def test_estop_puts_the_motor_stop_frame_on_the_bus(tmp_path: Path) -> None:
+    # The simulated motor as an RMD-L on python-can's virtual bus, behind the real driver: the
+    # e-stop must leave the daemon as a 0x81 frame to 0x141, seen by an independent listener.
+    cfg = config(tmp_path, rotator=BUS_ROTATOR)
+    async with running(cfg) as (client, station):
+        sim = station.devices.sim
+        assert sim is not None and sim.motor_drive is not None
+        drive = sim.motor_drive
+        await client.post("/api/lease", headers=OPERATOR)
+        await act(client, "calibrate")
+        await act(client, "start_insertion")
+        await until(
+            lambda: station.arm_goal is not None or station.workflow.latch is not None,
+            10.0,
+            "a first actuator command",
+        )
+        assert station.workflow.latch is None, station.workflow.latch
+        # The daemon drives the world's motor through the bus: motion commands arrived.
+        await until(
+            lambda: any(data[0] in (0xA2, 0xA4) for _, data in drive.requests), 5.0, "motion"
+        )
+        listener = can.Bus(interface="virtual", channel=drive.channel)
+        try:
+            r = await client.post("/api/estop", headers=OBSERVER)
+            assert r.status_code == 200 and r.json()["state"] == "estop"
+            frames = []
+            while (message := listener.recv(0.0)) is not None:
+                frames.append(message)
+        finally:
+            listener.shutdown()
+        # One 0x81 in turn; one more ahead of it when another request held the bus's turn.
+        stops = [m for m in frames if m.arbitration_id == 0x141 and m.data[0] == 0x81]
+        assert 1 <= len(stops) <= 2, [(hex(m.arbitration_id), m.data.hex()) for m in frames]
+        assert sim.world.motor.mode == "stopped"
+        assert station.stopped and station.arm_goal is None

@@ -20,23 +20,26 @@ from server.daemon.safety import (
     SetpointShaper,
     max_dipole_force_N,
 )
-from tests.daemon.harness import OPERATOR, PACE, act, config, running, until
+from tests.daemon.harness import BUS_ROTATOR, OPERATOR, PACE, act, config, running, until
 
 FAULTS = [
-    ("sensor_silence", "magnetometers"),
-    ("arm_disconnect", "arm"),
-    ("arm_protective_stop", "protective stop"),
-    ("motor_fault", "over_temperature"),
-    ("localization", "localization lost"),
+    ("sensor_silence", "magnetometers", False),
+    ("arm_disconnect", "arm", False),
+    ("arm_protective_stop", "protective stop", False),
+    ("motor_fault", "over_temperature", False),
+    # The drive on the virtual bus raises its over-temperature bit; the real driver reads it.
+    ("motor_fault", "over_temperature", True),
+    ("localization", "localization lost", False),
 ]
 
 
 @pytest.mark.asyncio
-@pytest.mark.parametrize(("fault", "words"), FAULTS)
+@pytest.mark.parametrize(("fault", "words", "on_bus"), FAULTS)
 async def test_each_watchdog_ends_in_a_safe_stop_with_nothing_lost(
-    tmp_path: Path, fault: str, words: str
+    tmp_path: Path, fault: str, words: str, on_bus: bool
 ) -> None:
-    async with running(config(tmp_path)) as (client, station):
+    cfg = config(tmp_path, rotator=BUS_ROTATOR) if on_bus else config(tmp_path)
+    async with running(cfg) as (client, station):
         await client.post("/api/lease", headers=OPERATOR)
         assert (await act(client, "calibrate")).status_code == 200
         assert (await act(client, "start_insertion")).status_code == 200
@@ -53,7 +56,9 @@ async def test_each_watchdog_ends_in_a_safe_stop_with_nothing_lost(
                 sim.inject(f"sensor_dead:{index}")
         else:
             sim.inject(fault)
-        await until(lambda: station.workflow.latch is not None, 6.0 * PACE, "the safe stop")
+        await until(lambda: station.workflow.latch is not None, 6.0 * PACE, "the latch")
+        # The latch comes first (nothing new is commanded), then the stops and the flush.
+        await until(lambda: station.safe_stops_completed >= 1, 2.0, "the safe stop")
         latch = station.workflow.latch
         assert latch is not None and latch.kind == "fault"
         assert words in latch.reason

@@ -5,16 +5,17 @@ loop scheduler's accounting; the bounded client queue."""
 from __future__ import annotations
 
 import asyncio
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from server.daemon.auth import Principal
-from server.daemon.loops import Mailbox, PeriodicLoop
+from server.daemon.loops import LoopStats, Mailbox, PeriodicLoop
 from server.daemon.recorder import Recorder, read_recording
 from server.daemon.storage import Storage
-from server.daemon.telemetry import ClientQueue
+from server.daemon.telemetry import ClientQueue, TelemetryHub
 from simulators.clock import SimClock
 from tests.daemon.harness import OPERATOR, act, config, running, until
 
@@ -113,6 +114,27 @@ async def test_loop_counts_missed_deadlines_and_skips_ahead() -> None:
     # Tick 2 ran 35 ms: it ended past its deadline and two more; the schedule skips them.
     assert loop.stats.missed == 3
     assert seen[3] == pytest.approx(seen[2] + 0.04)
+
+
+def test_loop_stats_hand_a_benchmark_every_tick_once() -> None:
+    stats = LoopStats("sensor", 100.0)
+    for k in range(5):
+        stats.record(0.01 * k, 0.001 * k)
+    first = stats.lateness_since(0)
+    for k in range(5, 8):
+        stats.record(0.01 * k, 0.001 * k)
+    second = stats.lateness_since(5)
+    assert first + second == pytest.approx([0.001 * k for k in range(8)])
+    assert stats.lateness_since(8) == []
+
+
+def test_a_broadcast_is_encoded_once_for_every_client() -> None:
+    hub = TelemetryHub(capacity=4)
+    clients = [hub.connect(Principal(f"c{k}", "observer")) for k in range(3)]
+    hub.broadcast({"type": "event", "value": np.float64(1.5)})
+    items = [client._items[0] for client in clients]
+    assert items[0] is items[1] is items[2]
+    assert json.loads(items[0].text) == {"type": "event", "value": 1.5}
 
 
 @pytest.mark.asyncio

@@ -33,6 +33,13 @@ def register(commands: Any) -> None:
     )
     parser.add_argument("--scenario", default=None, help="simulated station: scenario name/file")
     parser.add_argument("--data", type=Path, default=None, help="storage directory")
+    parser.add_argument(
+        "--motor-bus",
+        choices=("none", "virtual"),
+        default=None,
+        help="simulated station: the motor as an RMD-L on a virtual CAN bus, behind the real "
+        "RMD driver (virtual), or called directly (none, the default)",
+    )
     parser.set_defaults(run=run)
 
 
@@ -52,6 +59,10 @@ def configure(args: argparse.Namespace) -> StationConfig:
         data["simulation"]["scenario"] = args.scenario
     if args.data is not None:
         data["storage"]["directory"] = args.data
+    if args.motor_bus is not None:
+        if data["rotator"]["implementation"] != "sim":
+            raise ValueError("--motor-bus: only the simulated station's motor can be put on it")
+        data["rotator"]["bus"] = args.motor_bus
     return StationConfig.model_validate(data)
 
 
@@ -64,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
 
     config = configure(args)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    app = create_app(lambda: Station(config))
+    app = create_app(lambda: Station(config), freeze_heap=True)
     url = f"http://{config.server.host}:{config.server.port}"
     print(f"capnav serve: {'simulated' if config.simulated else 'hardware'} station on {url}")
     if config.auth.tokens is None:

@@ -23,7 +23,12 @@ router = APIRouter()
 Payload = Annotated[dict[str, Any] | None, Body()]
 
 
-def station_of(request: Request) -> Station:
+# The dependencies are coroutines on purpose: FastAPI runs a plain ``def`` dependency in its
+# thread pool, two thread hand-overs per request for a dictionary look-up, each waiting for
+# the GIL behind the loops (an e-stop request paid them too).
+
+
+async def station_of(request: Request) -> Station:
     station: Station = request.app.state.station
     return station
 
@@ -31,8 +36,8 @@ def station_of(request: Request) -> Station:
 StationDep = Annotated[Station, Depends(station_of)]
 
 
-def principal_of(request: Request) -> Principal:
-    station = station_of(request)
+async def principal_of(request: Request) -> Principal:
+    station: Station = request.app.state.station
     principal = station.auth.principal(bearer(request.headers.get("authorization")))
     if principal is None:
         raise HTTPException(

@@ -6,6 +6,7 @@ station; ``capnav serve`` builds it from the configuration.
 
 from __future__ import annotations
 
+import gc
 import logging
 import sys
 from collections.abc import AsyncIterator, Callable
@@ -30,17 +31,38 @@ lateness budget is 5 ms at p99. (Localization and the Navigator run in the compu
 process, :mod:`.compute`, not in threads of this one.)"""
 
 
-def create_app(station_factory: Callable[[], Station]) -> FastAPI:
+def create_app(station_factory: Callable[[], Station], freeze_heap: bool = False) -> FastAPI:
+    """The daemon's application.
+
+    Parameters
+    ----------
+    station_factory : callable
+        Builds the station, inside the lifespan.
+    freeze_heap : bool
+        Before the station starts, move every object alive then (the imported libraries,
+        the station's parts) out of the garbage collector's reach (:func:`gc.freeze`). Measured on
+        the simulated station: a full collection over them paused the event loop 30–86 ms,
+        several sensor periods. ``capnav serve`` sets it; tests, which build many apps in one
+        process, do not (frozen objects are never collected).
+    """
+
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         previous = sys.getswitchinterval()
         sys.setswitchinterval(_SWITCH_INTERVAL_S)
         station = station_factory()
         app.state.station = station
+        if freeze_heap:
+            # Before the devices start: the full collection takes a while, and once the
+            # motor is enabled its watchdog counts every stall of this loop.
+            gc.collect()
+            gc.freeze()
         await station.start()
         try:
             yield
         finally:
+            if freeze_heap:
+                gc.unfreeze()
             await station.stop()
             sys.setswitchinterval(previous)
 

@@ -24,6 +24,9 @@ log = logging.getLogger(__name__)
 
 _WINDOW = 1000
 """Ticks kept for the lateness percentile and the measured rate."""
+_VIEW_MAX_AGE_S = 0.1
+"""How long (real s) :meth:`LoopStats.as_dict` reuses its figures: /api/status at 100
+requests/s would otherwise sort every loop's window twice per request."""
 
 T = TypeVar("T")
 
@@ -45,6 +48,8 @@ class LoopStats:
     def __post_init__(self) -> None:
         self._lateness: deque[float] = deque(maxlen=_WINDOW)
         self._times: deque[float] = deque(maxlen=_WINDOW)
+        self._view: dict[str, float | int] | None = None
+        self._view_at = -math.inf
 
     def record(self, t_s: float, lateness_s: float) -> None:
         self.ticks += 1
@@ -60,26 +65,46 @@ class LoopStats:
 
     def lateness_percentile_s(self, q: float) -> float:
         """The ``q``-quantile (0..1) of the recent lateness, s (0 before any tick)."""
-        if not self._lateness:
-            return 0.0
-        ordered = sorted(self._lateness)
-        return ordered[min(len(ordered) - 1, max(0, math.ceil(q * len(ordered)) - 1))]
+        return _quantile(sorted(self._lateness), q)
+
+    def lateness_since(self, ticks: int) -> list[float]:
+        """The lateness of the ticks after the first ``ticks`` (those still in the window), s.
+
+        A benchmark reads this every few seconds to keep every tick of a long run.
+        """
+        newer = self.ticks - ticks
+        if newer <= 0:
+            return []
+        return list(self._lateness)[-min(newer, len(self._lateness)) :]
 
     @property
     def missed_fraction(self) -> float:
         return self.missed / max(1, self.ticks + self.missed)
 
     def as_dict(self) -> dict[str, float | int]:
-        return {
-            "rate_hz": round(self.rate_hz, 3),
-            "nominal_rate_hz": round(self.nominal_rate_hz, 3),
-            "lateness_p50_ms": round(self.lateness_percentile_s(0.5) * 1e3, 3),
-            "lateness_p99_ms": round(self.lateness_percentile_s(0.99) * 1e3, 3),
-            "ticks": self.ticks,
-            "missed": self.missed,
-            "overruns": self.overruns,
-            "errors": self.errors,
-        }
+        """The figures for /api/status and /metrics (at most :data:`_VIEW_MAX_AGE_S` old)."""
+        now = perf_seconds()
+        if self._view is None or now - self._view_at > _VIEW_MAX_AGE_S:
+            ordered = sorted(self._lateness)
+            self._view = {
+                "rate_hz": round(self.rate_hz, 3),
+                "nominal_rate_hz": round(self.nominal_rate_hz, 3),
+                "lateness_p50_ms": round(_quantile(ordered, 0.5) * 1e3, 3),
+                "lateness_p99_ms": round(_quantile(ordered, 0.99) * 1e3, 3),
+                "ticks": self.ticks,
+                "missed": self.missed,
+                "overruns": self.overruns,
+                "errors": self.errors,
+            }
+            self._view_at = now
+        return dict(self._view)
+
+
+def _quantile(ordered: list[float], q: float) -> float:
+    """The ``q``-quantile (0..1) of sorted values, nearest rank (0 for none)."""
+    if not ordered:
+        return 0.0
+    return ordered[min(len(ordered) - 1, max(0, math.ceil(q * len(ordered)) - 1))]
 
 
 class PeriodicLoop:

@@ -58,7 +58,7 @@ from server.daemon.safety import (
     WatchInputs,
 )
 from server.daemon.storage import Storage
-from server.daemon.telemetry import TelemetryHub
+from server.daemon.telemetry import Outgoing, TelemetryHub
 from server.daemon.workflow import IllegalActionError, Latch, Workflow
 from server.devices import StationDevices, build_devices
 from simulators.parameters import ArmParams, MotorParams
@@ -168,6 +168,9 @@ class Station:
         """Frames the sensor loop took from the array (a tick may take several)."""
         self.frames_read_at_stop = 0
         """Frames recorded before the last safe stop's flush."""
+        self.safe_stops_completed = 0
+        """Safe stops carried through (devices stopped, Navigator paused, recording flushed).
+        The latch comes first, so an observer can see the fault a moment before this."""
         self.localization_stats = LoopStats("localization", 100.0)
         self._capture: tuple[list[MagFrame], asyncio.Future[list[MagFrame]], int] | None = None
         self.compute = ComputeWorker(self.navigator_config, on_death=self._worker_died)
@@ -219,6 +222,8 @@ class Station:
             self.devices.sim.advance(self.clock.now())
         directory = self.config.storage.directory
         self.storage = Storage(directory / "capnav.sqlite3")
+        for peer in self.devices.peers:
+            await peer.start()  # a simulated drive answers on its bus before anyone asks
         for name, device in self._device_items():
             try:
                 await device.connect()
@@ -259,6 +264,8 @@ class Station:
         await self.compute.close()
         for _, device in self._device_items():
             await device.disconnect()
+        for peer in self.devices.peers:
+            await peer.close()
         if self.devices.sim is not None:
             await self.devices.sim.stop()
         if self.recorder is not None:
@@ -659,7 +666,7 @@ class Station:
         due = self.hub.due(self.real_clock.now())
         if not due:
             return
-        message = {"type": "telemetry", **self.telemetry()}
+        message = Outgoing({"type": "telemetry", **self.telemetry()})
         for client in due:
             client.offer(message)
 
@@ -689,6 +696,7 @@ class Station:
         if self.recorder is not None:
             # Everything up to the stop is on the disk before anyone looks.
             await asyncio.get_running_loop().run_in_executor(None, self.recorder.flush)
+        self.safe_stops_completed += 1
 
     def _worker_died(self, reason: str) -> None:
         """The compute worker crashed: no localization, no Navigator; safe stop."""

@@ -3,16 +3,43 @@
 The telemetry loop builds one snapshot per tick and offers it to every client whose chosen
 rate makes it due; workflow events and command results go to the clients too. A client that
 reads slowly loses its oldest messages (counted), never slows the loop: ``offer`` only
-appends to a deque.
+appends to a deque. A message offered to many clients is encoded once (:class:`Outgoing`):
+twenty clients at 30 Hz would otherwise encode the same snapshot 600 times a second.
 """
 
 from __future__ import annotations
 
 import asyncio
+import json
 from collections import deque
 from typing import Any
 
 from server.daemon.auth import Principal
+
+
+class Outgoing:
+    """One message for the clients, encoded to JSON text at most once, when first sent."""
+
+    __slots__ = ("_text", "payload")
+
+    def __init__(self, payload: dict[str, Any]) -> None:
+        self.payload = payload
+        self._text: str | None = None
+
+    def __getitem__(self, key: str) -> Any:
+        return self.payload[key]
+
+    @property
+    def text(self) -> str:
+        if self._text is None:
+            self._text = json.dumps(self.payload, allow_nan=False, default=_plain)
+        return self._text
+
+
+def _plain(value: Any) -> Any:
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    raise TypeError(f"not JSON-serialisable: {type(value).__name__}")
 
 
 class ClientQueue:
@@ -24,16 +51,17 @@ class ClientQueue:
         self.next_t_s = 0.0
         self.dropped = 0
         self.sent = 0
-        self._items: deque[dict[str, Any]] = deque(maxlen=capacity)
+        self._items: deque[Outgoing] = deque(maxlen=capacity)
         self._event = asyncio.Event()
 
-    def offer(self, message: dict[str, Any]) -> None:
+    def offer(self, message: dict[str, Any] | Outgoing) -> None:
+        """Queue ``message`` (a dict, or an :class:`Outgoing` shared with other clients)."""
         if len(self._items) == self._items.maxlen:
             self.dropped += 1
-        self._items.append(message)
+        self._items.append(message if isinstance(message, Outgoing) else Outgoing(message))
         self._event.set()
 
-    async def get(self) -> dict[str, Any]:
+    async def get(self) -> Outgoing:
         while not self._items:
             self._event.clear()
             await self._event.wait()
@@ -71,8 +99,9 @@ class TelemetryHub:
         return out
 
     def broadcast(self, message: dict[str, Any]) -> None:
+        shared = Outgoing(message)
         for client in self.clients:
-            client.offer(message)
+            client.offer(shared)
 
     @property
     def dropped(self) -> int:

@@ -52,13 +52,7 @@ async def websocket(ws: WebSocket) -> None:
 async def _send(ws: WebSocket, client: ClientQueue) -> None:
     while True:
         message = await client.get()
-        await ws.send_text(json.dumps(message, allow_nan=False, default=_plain))
-
-
-def _plain(value: Any) -> Any:
-    if hasattr(value, "tolist"):
-        return value.tolist()
-    raise TypeError(type(value).__name__)
+        await ws.send_text(message.text)
 
 
 def _error(kind: str, detail: str, ident: Any = None) -> dict[str, Any]:

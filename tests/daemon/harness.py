@@ -20,6 +20,14 @@ from server.daemon.station import Station
 PACE = 1.5
 """Simulated seconds per real second in the tests (the 2-core CI machine keeps up with the
 loops, localization on most frames, at this pace)."""
+BUS_ROTATOR: dict[str, Any] = {
+    "implementation": "sim",
+    "bus": "virtual",
+    # Simulated time, like the safety watchdogs below: a host stall costs PACE times as much.
+    "watchdog_ms": round(300 * PACE),
+    "host_silence_s": 0.3 * PACE,
+}
+"""The simulated motor as an RMD-L on python-can's virtual bus, behind the real driver."""
 OPERATOR = {"Authorization": "Bearer capnav-operator"}
 OBSERVER = {"Authorization": "Bearer capnav-observer"}
 
