@@ -15,7 +15,7 @@ import pytest
 from websockets.asyncio.client import ClientConnection, connect
 
 from server.daemon.recorder import read_recording
-from tests.daemon.harness import OPERATOR, config, served, until
+from tests.daemon.harness import BUS_ROTATOR, OPERATOR, config, served, until
 
 
 async def _result(ws: ClientConnection, ident: int) -> dict[str, Any]:
@@ -27,8 +27,10 @@ async def _result(ws: ClientConnection, ident: int) -> dict[str, Any]:
 
 @pytest.mark.asyncio
 @pytest.mark.timeout(60)
-async def test_a_whole_examination_over_http_and_websocket(tmp_path: Path) -> None:
-    cfg = config(tmp_path)
+@pytest.mark.parametrize("motor", ["called", "on the virtual bus"])
+async def test_a_whole_examination_over_http_and_websocket(tmp_path: Path, motor: str) -> None:
+    # "on the virtual bus": the motor is an RMD-L behind the real driver, frame by frame.
+    cfg = config(tmp_path, rotator=BUS_ROTATOR) if motor != "called" else config(tmp_path)
     async with served(cfg) as (address, station):
         base = f"http://{address}"
         async with (
