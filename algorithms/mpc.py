@@ -35,7 +35,9 @@ Translation in 3-D, with the desired magnetic force ``u`` (3-D) as the input::
   which is µN·v/√(v² + ε²) with ε = 19, 22, 25, 30 mm/s: we take 25 mm/s. ``friction_nominal``
   is therefore the Coulomb coefficient of the contact (dry PVC 0.2–0.4, wet tissue ≤ 0.05;
   default 0.1 between them), not an already "cut" one. For plain dragging (DMA) or tissue
-  that co-rotates, set ε ≈ 0.5–2 mm/s (a numerical smoothing of Coulomb friction). In the
+  that co-rotates, ε is a numerical smoothing of Coulomb friction: below ~5 mm/s only ipopt
+  solves it, and not once µN grows (trajectory following uses 5 mm/s and lets its friction
+  estimate make up for the creep the smoothing allows near rest). In the
   viscous-like regime v ≪ ε the uncertainty of µ and of ε are the same uncertainty (of
   µN/ε), so the friction scenarios cover both.
 - **Mass, load, drag** [A]: m = 10 g (simulators.parameters: the ring plus the shell);

@@ -62,8 +62,11 @@ def mpc_config_for(strategy: ActuationStrategy, **changes: object) -> MPCConfig:
     The smoothing speed ε of the friction µN·v/√(v² + ε²) is the contact's slip speed from
     the capsule's roll (:mod:`algorithms.mpc`): under RRMA 25 mm/s (the ±90°, 1 Hz rocking);
     under CRMA the continuous roll at the spin rate, ε = 2π f R (50 mm/s at 1 Hz, R = 8 mm);
-    under DMA there is no roll, so ε = 1 mm/s, a numerical smoothing of Coulomb friction,
-    solved with ipopt (the Gauss–Newton SQP fails on it, see :mod:`algorithms.mpc`).
+    under DMA there is no roll, so ε is a numerical smoothing of Coulomb friction: 5 mm/s,
+    which the Gauss–Newton SQP solves. (At 1 mm/s only ipopt solved it, and not at all once
+    the follower's friction estimate raised µN: 511 of 600 solves failed in the PVC tube.
+    What the smoothing gets wrong near rest — it lets a capsule creep under any force — the
+    friction estimate, :meth:`TrajectoryFollower._adapt_friction`, makes up.)
 
     Parameters
     ----------
@@ -79,8 +82,8 @@ def mpc_config_for(strategy: ActuationStrategy, **changes: object) -> MPCConfig:
         epsilon = 2.0 * math.pi * strategy.crma_frequency_hz * capsule_radius_m
         solver = "sqp-qrqp"
     else:
-        epsilon = 0.001
-        solver = "ipopt"
+        epsilon = 0.005
+        solver = "sqp-qrqp"
     settings: dict[str, object] = {
         "friction_smoothing_m_s": epsilon,
         "solver": solver,
@@ -130,6 +133,14 @@ class FollowerSettings:
     """Lower bound of the MPC's wall load (the contact never fully unloads in the model)."""
     capsule_mass_kg: float = 0.010
     """[D] simulators.parameters.PhysicsParams.capsule_mass_g."""
+    friction_adaptation_per_m: float = 87.0
+    """Rate of the MPC's friction estimate: ln κ̂ grows by this much per metre the capsule
+    falls behind the scheduled speed (and falls as much per metre it runs ahead). A capsule
+    held still under the cruise speed doubles κ̂ in 1 s, ten MPC steps (ln 2 / 0.008)."""
+    friction_scale_bounds: tuple[float, float] = (0.25, 4.0)
+    """Range of κ̂, the estimated friction over the MPC's nominal: the scenarios' ×{0.5, 1, 2}
+    widened by two each way (dry PVC under plain dragging holds at µ = 0.3–0.4 where the
+    nominal is 0.2; a fold adds its own hold)."""
     limits: PlacementLimits = field(default_factory=PlacementLimits)
 
     def __post_init__(self) -> None:
@@ -144,6 +155,7 @@ class FollowerSettings:
             "settle_timeout_s",
             "min_normal_load_N",
             "capsule_mass_kg",
+            "friction_adaptation_per_m",
         ):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
@@ -152,6 +164,16 @@ class FollowerSettings:
                 )
         if not isinstance(self.placement_evaluations, int) or self.placement_evaluations < 5:
             raise ValueError("FollowerSettings.placement_evaluations: expected an integer >= 5")
+        bounds = self.friction_scale_bounds
+        if not (
+            len(bounds) == 2
+            and all(isinstance(b, int | float) and math.isfinite(b) for b in bounds)
+            and 0.0 < bounds[0] <= 1.0 <= bounds[1]
+        ):
+            raise ValueError(
+                "FollowerSettings.friction_scale_bounds: expected (low, high) with "
+                f"0 < low <= 1 <= high, got {bounds!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -230,10 +252,42 @@ class TrajectoryFollower:
         self._arrived_t: float | None = None
         self._inside_since: float | None = None
         self._last_success = True
+        self._friction_scale = 1.0
+        self._last_solve_t: float | None = None
+        self._scheduled_speed_m_s = 0.0
 
     @property
     def s_reference(self) -> float | None:
         return self._s_ref
+
+    @property
+    def friction_scale(self) -> float:
+        """κ̂: the friction the MPC is told, over its nominal (1 at the start of a goal)."""
+        return self._friction_scale
+
+    def _adapt_friction(self, t_s: float, velocity_m_s: FloatArray, travel: FloatArray) -> None:
+        """Integral action for the MPC: adapt its friction to the capsule's shortfall.
+
+        The MPC plans with the nominal friction; a contact that holds harder (a dry tube under
+        plain dragging, a fold) leaves the capsule slower than the model says, and without
+        integral action it stays so (measured: DMA in the straight PVC tube stopped 28 mm in,
+        asking 5.8 mN where the contact held 7). The shortfall of the capsule's speed along
+        the travel under the speed the reference is scheduled to move at, integrated in
+        ln κ̂, scales the friction the model is given (µ and the load enter it only as µN, so
+        κ̂ scales the load parameter), and the force grows until the capsule keeps up; running
+        ahead gives it back. Friction, unlike an additive push, never moves a capsule at rest
+        in the model, so a large κ̂ only asks for more force. (The reference itself cannot
+        serve: it never falls behind the capsule, so a lag against it only ever grows κ̂.)
+        """
+        last, self._last_solve_t = self._last_solve_t, t_s
+        if last is None:
+            return
+        cfg = self.settings
+        shortfall = self._scheduled_speed_m_s - float(velocity_m_s @ travel)
+        low, high = cfg.friction_scale_bounds
+        log_scale = math.log(self._friction_scale)
+        log_scale += cfg.friction_adaptation_per_m * shortfall * (t_s - last)
+        self._friction_scale = min(high, max(low, math.exp(log_scale)))
 
     def _advance_reference(self, s_c: float, dt: float) -> None:
         cfg = self.settings
@@ -241,6 +295,7 @@ class TrajectoryFollower:
         assert self._s_ref is not None
         to_go = max(0.0, self._sign * (self.s_goal - self._s_ref)) * length
         speed = min(cfg.cruise_speed_m_s, math.sqrt(2.0 * cfg.decel_m_s2 * to_go))
+        self._scheduled_speed_m_s = speed
         s_ref = self._s_ref + self._sign * speed * dt / length
         # Never past the goal; never more than max_lead ahead of the capsule; never behind it.
         lead = self._sign * (s_ref - s_c) * length
@@ -314,6 +369,7 @@ class TrajectoryFollower:
             solved = True
             mpc_dt = self.mpc.config.dt_s
             self._next_solve_t = t_s + mpc_dt
+            self._adapt_friction(t_s, v, travel)
             refs, vrefs = horizon_reference(
                 self.path,
                 self._s_ref,
@@ -325,7 +381,7 @@ class TrajectoryFollower:
             )
             lift = 0.0 if self._placement is None else float(self._placement.achieved_force_N[2])
             load = max(cfg.min_normal_load_N, cfg.capsule_mass_kg * GRAVITY_M_S2 - lift)
-            solution = self.mpc.solve(p, v, refs, vrefs, normal_load_N=load)
+            solution = self.mpc.solve(p, v, refs, vrefs, normal_load_N=load * self._friction_scale)
             self._force = solution.force_N
             self._last_success = solution.success
             self._placement = place_actuator_for_force(

@@ -1,0 +1,99 @@
+"""Trajectory following's integral action: the MPC's friction estimate, alone and closed loop."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from algorithms.actuation_force import ActuationStrategy
+from algorithms.mpc import RobustMPC
+from algorithms.path import path_from_points
+from algorithms.trajectory_following import (
+    FollowerSettings,
+    TrajectoryFollower,
+    mpc_config_for,
+)
+from server.evaluation.navigation import run_tracking
+from simulators.environments import parse_scenario
+
+M_A, M_C = 67.7, 0.96
+DMA = ActuationStrategy("DMA")
+
+
+def _follower(**settings: object) -> TrajectoryFollower:
+    path = path_from_points([[-0.06, 0.0, 0.085], [0.0, 0.0, 0.085], [0.06, 0.0, 0.085]])
+    mpc = RobustMPC(mpc_config_for(DMA))
+    return TrajectoryFollower(
+        path,
+        1.0,
+        DMA,
+        mpc,
+        M_A,
+        M_C,
+        FollowerSettings(**settings),  # type: ignore[arg-type]
+    )
+
+
+def _run(
+    follower: TrajectoryFollower, t0: float, seconds: float, x0: float, speed: float
+) -> tuple[float, list[float]]:
+    """Step at 50 Hz with the capsule at ``x0`` moving at ``speed`` along +x; the along-x
+    force of every MPC solve."""
+    forces = []
+    t = t0
+    for k in range(round(seconds * 50)):
+        t = t0 + 0.02 * k
+        p = np.array([x0 + speed * (t - t0), 0.0, 0.085])
+        step = follower.step(t, p, np.array([speed, 0.0, 0.0]), np.array([1.0, 0, 0]), None)
+        if step.solved:
+            forces.append(float(step.force_N[0]))
+    return t, forces
+
+
+def test_the_friction_estimate_grows_while_the_capsule_is_held_and_gives_back_after() -> None:
+    follower = _follower()
+    assert follower.friction_scale == 1.0
+    # Held still under a reference scheduled at the cruise speed: ln κ̂ grows by
+    # 87 /m × 8 mm/s = 0.70 per second, κ̂ doubles each second, and the force follows.
+    t, held = _run(follower, 0.0, 1.0, -0.05, 0.0)
+    assert follower.friction_scale == pytest.approx(2.0, rel=0.1)
+    t, still_held = _run(follower, t + 0.02, 1.0, -0.05, 0.0)
+    assert follower.friction_scale == pytest.approx(4.0, rel=0.1)
+    assert still_held[-1] > 1.5 * held[0] > 0.0
+    # Bounded: it never asks the model for more than four times its friction.
+    t, _ = _run(follower, t + 0.02, 1.0, -0.05, 0.0)
+    assert follower.friction_scale == 4.0
+    # Running ahead of the schedule (16 mm/s against 8) gives it back.
+    _run(follower, t + 0.02, 1.0, -0.05, 0.016)
+    assert follower.friction_scale == pytest.approx(2.0, rel=0.15)
+
+
+def test_a_capsule_that_keeps_up_leaves_the_estimate_alone() -> None:
+    follower = _follower()
+    _run(follower, 0.0, 2.0, -0.05, 0.008)  # at the cruise speed, from the first step
+    assert follower.friction_scale == pytest.approx(1.0, abs=0.05)
+
+
+def test_the_estimate_bounds_are_checked() -> None:
+    with pytest.raises(ValueError, match="friction_scale_bounds"):
+        FollowerSettings(friction_scale_bounds=(1.5, 4.0))
+    with pytest.raises(ValueError, match="friction_adaptation_per_m"):
+        FollowerSettings(friction_adaptation_per_m=0.0)
+
+
+def test_plain_dragging_follows_a_trajectory_in_a_dry_tube() -> None:
+    # DMA in dry PVC (µ = 0.3 in the simulator, 0.2 in the MPC's model): without the
+    # integral action the MPC asked 5.8 mN where the contact held 7 and the capsule stopped
+    # 28 mm into the 180 mm tube; with it, the capsule reaches the goal.
+    scenario = parse_scenario(
+        {
+            "name": "dry-straight",
+            "material": "pvc",
+            "centerline_mm": [[-50, 0, 90], [50, 0, 90]],
+            "radius_mm": 10.0,
+        },
+        "test",
+    )
+    result = run_tracking(scenario, "dma", seed=2, time_limit_s=40.0)
+    assert result.reached, result
+    assert result.final_error_m < 0.005
