@@ -103,6 +103,10 @@ class NavigatorConfig:
     """[A] a visit not finished after this long ends with reason "timeout"."""
     record_hz: float = 20.0
     """[A] most insertion samples recorded per second (the path thins to 10 Hz anyway)."""
+    mpc_rescue_time_limit_s: float | None = None
+    """Wall-time cap of the MPC's rescue solve, s; ``None``: the MPC's own (50 ms, for a
+    real-time loop). The lock-step evaluation lifts it: its world waits for the controller,
+    and a cap would make a result depend on how loaded the host is."""
     max_shaft_rate_rad_s: float = 0.3
     """[A] fastest turn of the actuator's shaft (the arm's tool axis) between commands: a
     third of the simulated arm's 1 rad/s tool-rotation cap, so the arm keeps up and the
@@ -282,7 +286,10 @@ class Navigator:
         """Build the trajectory-following MPC now (≈0.1–1 s of symbolic work), so the first
         TF visit does not stall the control loop that steps the Navigator."""
         if self._mpc is None:
-            self._mpc = RobustMPC(mpc_config_for(self.config.strategy))
+            changes: dict[str, object] = {}
+            if self.config.mpc_rescue_time_limit_s is not None:
+                changes["rescue_time_limit_s"] = self.config.mpc_rescue_time_limit_s
+            self._mpc = RobustMPC(mpc_config_for(self.config.strategy, **changes))
 
     def insertion_samples(self) -> tuple[FloatArray, FloatArray]:
         """The recorded insertion: times (N,) in s and positions (N, 3) in m."""

@@ -33,9 +33,20 @@ _STRATEGY_KIND: dict[Actuation, StrategyKind] = {
 }
 
 
+EVALUATION_RESCUE_TIME_LIMIT_S = 2.0
+"""The MPC's rescue-solve cap in the lock-step evaluation, s: far above any solve (p99
+3.5 ms, BENCHMARKS.md), so a result never depends on the host's load. Measured: with the
+daemon's 50 ms cap, plain dragging in a dry tube reached its goal on an idle host and, with
+195 failed solves, not on one running two other evaluations."""
+
+
 def navigator_config_for(actuation: Actuation | str) -> NavigatorConfig:
-    """The Navigator with every setting at its default but the actuation method."""
-    return NavigatorConfig(strategy=ActuationStrategy(kind=_STRATEGY_KIND[Actuation(actuation)]))
+    """The Navigator with every setting at its default but the actuation method (and the
+    MPC's rescue uncapped, :data:`EVALUATION_RESCUE_TIME_LIMIT_S`)."""
+    return NavigatorConfig(
+        strategy=ActuationStrategy(kind=_STRATEGY_KIND[Actuation(actuation)]),
+        mpc_rescue_time_limit_s=EVALUATION_RESCUE_TIME_LIMIT_S,
+    )
 
 
 @dataclass(frozen=True)

@@ -113,7 +113,7 @@ def run_tracking(
     path = desired_trajectory(scenario)
     strategy = navigator_config_for(method).strategy
     nav_cfg = navigator_config_for(method)
-    mpc = RobustMPC(mpc_config_for(strategy))
+    mpc = RobustMPC(mpc_config_for(strategy, rescue_time_limit_s=nav_cfg.mpc_rescue_time_limit_s))
     follower = TrajectoryFollower(
         path,
         TRACKING_GOAL_S,
