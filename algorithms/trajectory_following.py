@@ -282,6 +282,12 @@ class TrajectoryFollower:
         last, self._last_solve_t = self._last_solve_t, t_s
         if last is None:
             return
+        if self._s_ref == self.s_goal:
+            # The reference has arrived: no schedule is left to keep up with, and a friction
+            # learnt through the bends (the lag there is partly their geometry) makes the
+            # MPC push too hard for the last millimetres; settling uses the nominal model.
+            self._friction_scale = 1.0
+            return
         cfg = self.settings
         shortfall = self._scheduled_speed_m_s - float(velocity_m_s @ travel)
         low, high = cfg.friction_scale_bounds

@@ -74,6 +74,17 @@ def test_a_capsule_that_keeps_up_leaves_the_estimate_alone() -> None:
     assert follower.friction_scale == pytest.approx(1.0, abs=0.05)
 
 
+def test_settling_at_the_goal_uses_the_nominal_friction() -> None:
+    follower = _follower()
+    t, _ = _run(follower, 0.0, 1.0, -0.05, 0.0)  # held: the estimate has grown
+    assert follower.friction_scale > 1.5
+    # Next to the goal the reference arrives within a second; the estimate, learnt for
+    # keeping up with a schedule that is now over, is dropped.
+    _run(follower, t + 0.02, 1.5, 0.0595, 0.0)
+    assert follower.s_reference == 1.0
+    assert follower.friction_scale == 1.0
+
+
 def test_the_estimate_bounds_are_checked() -> None:
     with pytest.raises(ValueError, match="friction_scale_bounds"):
         FollowerSettings(friction_scale_bounds=(1.5, 4.0))
