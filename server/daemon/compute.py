@@ -391,14 +391,20 @@ class ComputeWorker:
                 with contextlib.suppress(Exception):
                     self._loop.remove_reader(channel.conn.fileno())
 
-    async def _request(self, channel: _Channel | None, op: str, args: tuple[Any, ...]) -> Any:
+    def _enqueue(
+        self, channel: _Channel | None, op: str, args: tuple[Any, ...]
+    ) -> asyncio.Future[Any]:
+        """Send a request; the future its reply will resolve (replies come in order)."""
         if channel is None or self.dead is not None:
             raise WorkerError(self.dead or "compute worker not started")
         assert self._loop is not None
         future: asyncio.Future[Any] = self._loop.create_future()
         channel.send((op, args))
         channel.pending.append(future)
-        return await future
+        return future
+
+    async def _request(self, channel: _Channel | None, op: str, args: tuple[Any, ...]) -> Any:
+        return await self._enqueue(channel, op, args)
 
     def _request_sync(self, channel: _Channel | None, op: str, args: tuple[Any, ...]) -> Any:
         if channel is None or self.dead is not None:
@@ -439,12 +445,8 @@ class ComputeWorker:
         args: tuple[Any, ...],
         on_view: Callable[[NavView | None], None] | None,
     ) -> None:
-        if channel is None or self.dead is not None:
-            raise WorkerError(self.dead or "compute worker not started")
-        assert self._loop is not None
-        future: asyncio.Future[Any] = self._loop.create_future()
-        channel.send((op, args))
-        channel.pending.append(future)
+        future = self._enqueue(channel, op, args)
+        assert channel is not None
         name = channel.name
 
         def done(f: asyncio.Future[Any]) -> None:
