@@ -11,6 +11,7 @@ dead-man through the daemon.
 from __future__ import annotations
 
 import asyncio
+import itertools
 import json
 import os
 import signal
@@ -75,24 +76,41 @@ _STEPS_AFTER = 10
 """Tele-operation steps watched after the dead-man time (0.5 s at the 20 Hz control rate)."""
 
 
-def _in_force_s(sent: list[tuple[float, float]], duration_s: float, t_end_s: float) -> float:
-    """Simulated time, up to ``t_end_s``, during which a jog was surely in force.
+def _in_force(
+    sent: list[tuple[float, float]], duration_s: float, t_end_s: float
+) -> list[tuple[float, float]]:
+    """Simulated time windows, up to ``t_end_s``, in which a jog was surely in force.
 
     Jog k was stamped somewhere in ``sent[k]`` = (clock before the send, clock at its
     reply) and runs ``duration_s`` from its stamp, so it was in force over
     [reply, before + duration] at least. On a loaded host the resends come late and leave
     gaps: this is the jogging that actually happened, not the wall time the loop took.
-    The tele-operation mapper integrates a jog from one of its steps to the next, so the
-    whole of this time moves the target, however few steps ran in it.
     """
     windows = sorted((after, min(before + duration_s, t_end_s)) for before, after in sent)
-    total = 0.0
-    reach = -np.inf
+    merged: list[tuple[float, float]] = []
     for start, end in windows:
-        start = max(start, reach)
-        if end > start:
-            total += end - start
-            reach = end
+        if merged and start <= merged[-1][1]:
+            merged[-1] = (merged[-1][0], max(merged[-1][1], end))
+        elif end > start:
+            merged.append((start, end))
+    return merged
+
+
+def _carried_out_s(
+    windows: list[tuple[float, float]], samples: list[Sample], catch_up_s: float
+) -> float:
+    """How much of the jogs' time the tele-operation steps seen carried out, s.
+
+    The mapper integrates a jog from one of its steps to the next, but at most
+    ``catch_up_s`` of it (``TeleopSettings.max_catch_up_s``): time in which no step ran (the
+    Navigator holds while localization is lost; a stalled host) is not caught up. A step the
+    watcher missed only makes this smaller than what the mapper did.
+    """
+    steps = sorted({t for t, mode, _ in samples if mode == "teleop"})
+    total = 0.0
+    for a, b in itertools.pairwise(steps):
+        lo = max(a, b - catch_up_s)
+        total += sum(max(0.0, min(b, end) - max(lo, start)) for start, end in windows)
     return total
 
 
@@ -106,7 +124,7 @@ def _check_deadman(
     start_m: np.ndarray,
     t_jogs_started: float,
     t_last_issue: float,
-    in_force_s: float,
+    carried_s: float,
     deadman_s: float,
 ) -> None:
     """The commanded target moved while jogs came, and not once after the dead-man time.
@@ -132,11 +150,11 @@ def _check_deadman(
     assert _teleop_steps_after(samples, t_last_issue + deadman_s) >= _STEPS_AFTER
     assert after, "no commanded target after the dead-man time"
     travelled = float(np.linalg.norm(after[0] - start_m))
-    # That the jogs moved it at all (a tenth of speed x the time the jogs were surely in
-    # force: far above the held target's zero motion); how far a jog goes is the teleop
-    # mapper's business (tests/test_teleop).
-    assert travelled > 0.1 * 0.003 * in_force_s, (
-        f"the jogs moved the target only {travelled * 1e3:.2f} mm in {in_force_s:.2f} s of jogs"
+    # That the jogs moved it at all (a tenth of speed x the jog time the steps carried out:
+    # far above the held target's zero motion); how far a jog goes is the teleop mapper's
+    # business (tests/test_teleop).
+    assert travelled > 0.1 * 0.003 * carried_s, (
+        f"the jogs moved the target only {travelled * 1e3:.2f} mm in {carried_s:.2f} s of jogs"
     )
     drift = max(float(np.linalg.norm(c - after[0])) for c in after)
     # The held target is the same point every step (no estimate enters it).
@@ -218,16 +236,18 @@ async def test_the_jog_deadman_stops_the_target_over_websocket_and_rest(tmp_path
                 await asyncio.sleep(0.1)
             t_end = t_last + deadman
             # The daemon caps a jog's duration at the dead-man time.
-            in_force = _in_force_s(sent, min(0.5, deadman), t_end)
-            # At least a control period of jogging, or the motion check below says little.
-            period = 1.0 / cfg.server.control_rate_hz
-            assert in_force >= period, f"the jogs were surely in force only {in_force:.3f} s"
+            windows = _in_force(sent, min(0.5, deadman), t_end)
 
             def quiet(t: float = t_end) -> bool:
                 return _teleop_steps_after(samples, t) >= _STEPS_AFTER
 
             await until(quiet, 20.0, f"{_STEPS_AFTER} tele-operation steps after the dead-man")
-            _check_deadman(samples, start, t_started, t_last, in_force, deadman)
+            catch_up = station.navigator_config.teleop.max_catch_up_s
+            carried = _carried_out_s(windows, samples, catch_up)
+            # At least a control period of jogging, or the motion check says little.
+            period = 1.0 / cfg.server.control_rate_hz
+            assert carried >= period, f"the steps carried out only {carried:.3f} s of jogs"
+            _check_deadman(samples, start, t_started, t_last, carried, deadman)
             assert station.workflow.latch is None, station.workflow.latch
         stop.set()
         await watcher

@@ -277,6 +277,8 @@ function applyStatus(status) {
 
 function newExamination() {
   ui.pathLoaded = false;
+  refreshGoals.forget();
+  refreshResults.forget();
   ui.goals = [];
   ui.results = [];
   view.setPath(null);
@@ -304,25 +306,47 @@ async function loadPath() {
   }
 }
 
-async function refreshGoals() {
-  try {
-    const data = await ui.api.get("/api/goals");
-    ui.goals = data.goals;
-    renderGoals();
-  } catch (error) {
-    logEvent(`goals: ${error.detail || error}`, "error");
-  }
+// The periodic refresh and a command's follow-up refresh can be in flight together and
+// answer in either order: only an answer newer than the last one applied is used, or a list
+// fetched before a change (a reorder, a rename) would put the old list back after it.
+function newestOnly(what, fetch, apply) {
+  let issued = 0;
+  let applied = 0;
+  const refresh = async () => {
+    const id = ++issued;
+    try {
+      const data = await fetch();
+      if (id <= applied) return;
+      applied = id;
+      apply(data);
+    } catch (error) {
+      logEvent(`${what}: ${error.detail || error}`, "error");
+    }
+  };
+  // Drops the answers still in flight (a new examination began).
+  refresh.forget = () => {
+    applied = issued;
+  };
+  return refresh;
 }
 
-async function refreshResults() {
-  try {
-    const data = await ui.api.get("/api/results");
+const refreshGoals = newestOnly(
+  "goals",
+  () => ui.api.get("/api/goals"),
+  (data) => {
+    ui.goals = data.goals;
+    renderGoals();
+  },
+);
+
+const refreshResults = newestOnly(
+  "results",
+  () => ui.api.get("/api/results"),
+  (data) => {
     ui.results = data.results;
     renderGoals();
-  } catch (error) {
-    logEvent(`results: ${error.detail || error}`, "error");
-  }
-}
+  },
+);
 
 // ----- permissions: why something cannot be done now -----
 function actionEntry(action) {
