@@ -101,6 +101,17 @@ class NavigatorConfig:
     this much above its closest approach (above the localizer's ~0.5 mm noise)."""
     visit_timeout_s: float = 600.0
     """[A] a visit not finished after this long ends with reason "timeout"."""
+    progress_timeout_s: float | None = 60.0
+    """[A] an autonomous visit (TF, backward AP) ends with reason "no-progress" when its
+    capsule, farther than ``capture_radius_m`` from the goal along the path, has not come
+    ``progress_step_m`` closer to it for this long: a capsule stuck in a bend, which a
+    physician would not watch for ``visit_timeout_s``. ``None``: no such check. A
+    tele-operated visit is the operator's to end."""
+    progress_step_m: float = 0.005
+    """[A] the along-path gain toward the goal that counts as progress (ten times the
+    localizer's noise, so jitter does not count)."""
+    progress_check_s: float = 1.0
+    """[A] how often progress is judged (a closest-point query on the path each time)."""
     record_hz: float = 20.0
     """[A] most insertion samples recorded per second (the path thins to 10 Hz anyway)."""
     mpc_rescue_time_limit_s: float | None = None
@@ -139,6 +150,9 @@ class GoalResult:
     ended_t_s: float
     reached: bool
     reason: str
+    """How it ended: "settled" (TF), "at-goal" or "passed-goal" (backward AP), "operator-done"
+    (tele-operation), or, not reached, "timeout" (any method, ``visit_timeout_s``), TF's own
+    "timeout" (did not settle), "no-progress" (``progress_timeout_s``), "aborted"."""
     final_position_m: FloatArray
     error_m: float
     """|estimated final position − goal point|, m."""
@@ -199,6 +213,13 @@ class _Visit:
     last_position: FloatArray | None = None
     closest_m: float = math.inf
     """Backward AP: the closest estimated approach to the goal so far, m."""
+    progress_best_m: float = math.inf
+    """Autonomous visits: the least along-path distance to the goal at a progress mark, m."""
+    progress_t_s: float = -math.inf
+    """When that mark was made (or the capsule was last near the goal), s; the first
+    judgement makes the first mark."""
+    progress_checked_t_s: float = -math.inf
+    """When progress was last judged, s."""
 
 
 class Navigator:
@@ -528,6 +549,8 @@ class Navigator:
             visit.s_start = float(self._path.closest(p)[0])
         if t_s - visit.started_t_s >= self.config.visit_timeout_s:
             return self._finish(t_s, visit, False, "timeout", events, est)
+        if visit.method is not WithdrawalMethod.TELEOP and self._stuck(t_s, visit, goal, p):
+            return self._finish(t_s, visit, False, "no-progress", events, est)
 
         if visit.method is WithdrawalMethod.TF:
             assert visit.follower is not None
@@ -617,17 +640,48 @@ class Navigator:
                 cfg.follower,
             )
         elif visit.method is WithdrawalMethod.BACKWARD_AP:
-            # The AP's forward axis from the insertion; toward the goal is backward unless the
-            # goal lies ahead (a revisit deeper in).
+            # Which way to go is all backward AP is told (the physician knows whether the
+            # lesion lies deeper or shallower than the capsule): along the path, from where
+            # the capsule is to the goal. Its forward axis starts as the path's deeper-pointing
+            # tangent there; from then on the AP follows the lumen by itself, path-free. (A
+            # straight-line test against the insertion's last axis sent the capsule deeper
+            # for a goal behind a U-turn.)
             last = self._samples_p[-1] if self._samples_p else goal.point_m
             here = self._results[-1].final_position_m if self._results else last
-            direction = 1 if float((goal.point_m - here) @ self._forward_axis) > 0.0 else -1
+            s_here = float(self._path.closest(here)[0])
+            direction = 1 if goal.s > s_here else -1
             visit.propulsion = AutomaticPropulsion(
-                self._forward_axis, direction=direction, settings=cfg.propulsion_settings()
+                np.asarray(self._path.tangent(s_here), dtype=float),
+                direction=direction,
+                settings=cfg.propulsion_settings(),
             )
         else:
             visit.jogs = JogMapper(cfg.teleop)
         self._visit = visit
+
+    def _stuck(self, t_s: float, visit: _Visit, goal: Goal, p: FloatArray) -> bool:
+        """Whether an autonomous visit has made no progress toward its goal for
+        ``progress_timeout_s`` (:class:`NavigatorConfig`), judged every ``progress_check_s``."""
+        cfg = self.config
+        if (
+            cfg.progress_timeout_s is None
+            or t_s < visit.progress_checked_t_s + cfg.progress_check_s
+        ):
+            return False
+        assert self._path is not None
+        visit.progress_checked_t_s = t_s
+        s = float(self._path.closest(p)[0])
+        remaining = self._path.arc_length(min(s, goal.s), max(s, goal.s))
+        if remaining <= cfg.capture_radius_m:
+            # Near the goal the method's own rules end the visit (settling, passing).
+            visit.progress_t_s = t_s
+            visit.progress_best_m = remaining
+            return False
+        if remaining <= visit.progress_best_m - cfg.progress_step_m:
+            visit.progress_best_m = remaining
+            visit.progress_t_s = t_s
+            return False
+        return t_s - visit.progress_t_s >= cfg.progress_timeout_s
 
     def _finish(
         self,

@@ -237,3 +237,102 @@ def test_backward_ap_stops_only_near_the_goal_once_it_is_passed() -> None:
     [result] = nav.results
     assert result.reason == "passed-goal"
     assert result.error_m == pytest.approx(0.0045, abs=1e-3)
+
+
+def _withdraw_with_capsule_at(nav: Navigator, method: str, xs: list[float], dt: float) -> float:
+    """Steps a withdrawal with the capsule estimated at ``xs[k]`` (on the recorded line) at
+    t = 20 + k·dt; returns the time after the last step."""
+    nav.start_withdrawal(20.0, method)
+    t = 20.0
+    for x in xs:
+        nav.step(t, _estimate(t, np.array([x, 0.0, 0.09])), np.array([x, 0.0, 0.24]))
+        if nav.results:
+            break
+        t += dt
+    return t
+
+
+@pytest.mark.parametrize("method", ["backward-ap", "tf"])
+def test_an_autonomous_visit_with_no_progress_ends_as_failed(method: str) -> None:
+    nav = _inserted_navigator()
+    nav.generate_path()
+    nav.set_goals([0.5])  # 50 mm back along the path from where the capsule sits
+    timeout = nav.config.progress_timeout_s
+    assert timeout is not None
+    # Stuck 50 mm from the goal: the visit ends after the progress timeout, not before.
+    t_end = _withdraw_with_capsule_at(nav, method, [0.05] * int(2 * timeout / 0.5), 0.5)
+    [result] = nav.results
+    assert not result.reached and result.reason == "no-progress"
+    assert timeout <= t_end - 20.0 <= timeout + 2 * nav.config.progress_check_s
+
+
+@pytest.mark.parametrize("method", ["backward-ap", "tf"])
+def test_slow_progress_toward_the_goal_is_not_a_stall(method: str) -> None:
+    nav = _inserted_navigator()
+    nav.generate_path()
+    nav.set_goals([0.5])
+    timeout = nav.config.progress_timeout_s
+    assert timeout is not None
+    # Toward the goal at 6 mm per progress timeout (the step is 5 mm) for three timeouts.
+    speed = 1.2 * nav.config.progress_step_m / timeout
+    xs = [0.05 - speed * 0.5 * k for k in range(int(3 * timeout / 0.5))]
+    _withdraw_with_capsule_at(nav, method, xs, 0.5)
+    assert not nav.results
+    assert nav.current_visit == 0
+
+
+def test_a_teleoperated_visit_is_never_ended_for_want_of_progress() -> None:
+    nav = _inserted_navigator()
+    nav.generate_path()
+    nav.set_goals([0.5])
+    timeout = nav.config.progress_timeout_s
+    assert timeout is not None
+    _withdraw_with_capsule_at(nav, "teleop", [0.05] * int(3 * timeout / 0.5), 0.5)
+    assert not nav.results
+
+
+def _u_turn_navigator() -> Navigator:
+    """A Navigator whose insertion went 100 mm along +x, round a U-turn of 20 mm radius,
+    then 70 mm back along −x, 40 mm beside the way in (ending at x = 30 mm), at 5 mm/s."""
+    nav = Navigator([1.0, 0.0, 0.0])
+    nav.start_insertion(0.0)
+    radius, straight, back, speed = 0.02, 0.1, 0.07, 0.005
+    length = straight + math.pi * radius + back
+    t = 0.0
+    while speed * t <= length:
+        d = speed * t
+        if d < straight:
+            p, v = np.array([d, 0.0, 0.09]), np.array([speed, 0.0, 0.0])
+        elif d < straight + math.pi * radius:
+            a = (d - straight) / radius
+            p = np.array([straight + radius * math.sin(a), radius * (1 - math.cos(a)), 0.09])
+            v = speed * np.array([math.cos(a), math.sin(a), 0.0])
+        else:
+            p = np.array([straight - (d - straight - math.pi * radius), 2 * radius, 0.09])
+            v = np.array([-speed, 0.0, 0.0])
+        nav.step(t, _estimate(t, p, v))
+        t += 0.05
+    nav.finish_insertion(t)
+    return nav
+
+
+def test_backward_ap_goes_back_along_the_lumen_to_a_goal_behind_a_u_turn() -> None:
+    nav = _u_turn_navigator()
+    path = nav.generate_path()
+    # The goal on the way in, 10 mm from the entry: in a straight line it lies *ahead* of the
+    # capsule at the far end (along the last travel direction, −x), but along the lumen it
+    # is behind it, round the U-turn.
+    s_goal = path.s_at_distance(0.0, 0.01)
+    nav.set_goals([s_goal])
+    end = np.asarray(path.point(1.0), dtype=float)
+    goal = nav.goals[0].point_m
+    assert float((goal - end) @ np.array([-1.0, 0.0, 0.0])) > 0.0
+    nav.start_withdrawal(100.0, "backward-ap")
+    # A second of steps with the capsule still: the AP leans the actuator out to get it going.
+    for k in range(20):
+        t = 100.0 + 0.05 * k
+        step = nav.step(t, _estimate(t, end), end + np.array([0.0, 0.0, 0.15]))
+    assert step.mode == "backward-ap" and step.command is not None
+    # The actuator leads the capsule back toward the U-turn (+x), not on toward the entry.
+    lead = step.command.center_m - end
+    assert lead[0] > 0.005 and abs(lead[1]) < 0.5 * lead[0], lead
