@@ -14,6 +14,7 @@ import server.evaluation.closed_loop as closed_loop
 from algorithms.localization import Tracker
 from algorithms.propulsion import AutomaticPropulsion
 from server.cli import main
+from server.commands.evaluate import Job, evaluate
 from simulators.environments import load_scenario
 from simulators.world import Actuation
 
@@ -162,3 +163,21 @@ def test_tracking_runs_summarise_into_the_tracking_keys(tmp_path: Path) -> None:
     assert tracking["success_rate"] == (1.0 if record["reached"] else 0.0)
     if record["reached"]:
         assert tracking["error_mm_mean"] == pytest.approx(record["tracking_error_mm"], abs=0.01)
+
+
+def test_parallel_runs_come_back_in_the_jobs_order_with_the_serial_results() -> None:
+    # Handed out longest tube first (tube No.4 before the straight tube), collected as they
+    # finish; the document lists them as asked, each the same as run alone (seeded).
+    jobs: list[Job] = [
+        ("insertion", "pvc-straight", "rrma", 3, 1.0, (), False),
+        ("insertion", "tube-no4", "rrma", 4, 1.0, (), False),
+        ("insertion", "pvc-straight", "dma", 5, 1.0, (), False),
+    ]
+    serial = evaluate(jobs, workers=1)
+    parallel = evaluate(jobs, workers=2)
+    assert [(r["environment"], r["seed"]) for r in parallel["runs"]] == [
+        ("pvc-straight", 3),
+        ("tube-no4", 4),
+        ("pvc-straight", 5),
+    ]
+    assert parallel == serial

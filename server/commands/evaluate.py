@@ -20,6 +20,8 @@ import statistics
 from pathlib import Path
 from typing import Any
 
+import threadpoolctl
+
 from server.commands.progress import ProgressBar
 from server.commands.runs import group_runs, mean_or_none, success_and_speeds
 from server.evaluation.closed_loop import InsertionResult, run_insertion
@@ -337,23 +339,42 @@ def format_table(rows: list[dict[str, Any]]) -> str:
     return "\n\n".join(blocks)
 
 
-def evaluate(jobs: list[Job], workers: int = 1, quiet: bool = True) -> dict[str, Any]:
-    """Run the jobs (in ``workers`` processes) and return the ``capnav.evaluate/1`` document."""
-    progress = ProgressBar("closed-loop runs", enabled=not quiet)
-    runs: list[dict[str, Any]] = []
+def _one_blas_thread() -> None:
+    """A worker process's BLAS runs on its own thread: the pool already gives every core a
+    process, and the closed loop's small matrices gain nothing from more threads (they only
+    compete with the other workers)."""
+    threadpoolctl.threadpool_limits(limits=1, user_api="blas")
 
-    def done(record: dict[str, Any]) -> None:
-        runs.append(record)
-        progress.update(len(runs) / len(jobs), f"{len(runs)}/{len(jobs)}")
+
+def _longest_first(jobs: list[Job]) -> list[int]:
+    """Job indices, the longest tube first: handed out in that order, the last runs to
+    finish are short ones, and no worker is left running a long one alone at the end."""
+    lengths = {name: load_scenario(name).tube.length_m for name in {job[1] for job in jobs}}
+    return sorted(range(len(jobs)), key=lambda i: -lengths[jobs[i][1]])
+
+
+def evaluate(jobs: list[Job], workers: int = 1, quiet: bool = True) -> dict[str, Any]:
+    """Run the jobs (in ``workers`` processes) and return the ``capnav.evaluate/1`` document
+    (its runs in the jobs' order, whichever finished first)."""
+    progress = ProgressBar("closed-loop runs", enabled=not quiet)
+    records: dict[int, dict[str, Any]] = {}
+
+    def done(index: int, record: dict[str, Any]) -> None:
+        records[index] = record
+        progress.update(len(records) / len(jobs), f"{len(records)}/{len(jobs)}")
 
     if workers == 1:
-        for job in jobs:
-            done(_one_run(job))
+        for index, job in enumerate(jobs):
+            done(index, _one_run(job))
     else:
-        with concurrent.futures.ProcessPoolExecutor(max_workers=workers) as pool:
-            for record in pool.map(_one_run, jobs):
-                done(record)
+        with concurrent.futures.ProcessPoolExecutor(
+            max_workers=workers, initializer=_one_blas_thread
+        ) as pool:
+            futures = {pool.submit(_one_run, jobs[i]): i for i in _longest_first(jobs)}
+            for future in concurrent.futures.as_completed(futures):
+                done(futures[future], future.result())
     progress.close()
+    runs = [records[i] for i in range(len(jobs))]
     return {"schema": SCHEMA, "summary": summarise(runs), "runs": runs}
 
 
