@@ -23,7 +23,8 @@ Each control step, from the *estimated* capsule state:
    ``max_actuator_speed_m_s`` (the arm's speed cap, as in automatic propulsion).
 
 The wall load in the MPC's friction is the capsule's weight less the vertical pull of the last
-placement (the lift unloads the contact, ref §3.2), bounded below.
+placement (the lift unloads the contact, ref §3.2); a pull stronger than the weight presses the
+capsule on the lumen's roof with the difference. It is bounded below.
 
 Arrival: once the reference has reached the goal, the follower is done when the estimated
 capsule centre has stayed within ``settle_tolerance_m`` of the goal along the path for
@@ -137,6 +138,18 @@ class FollowerSettings:
     """Rate of the MPC's friction estimate: ln κ̂ grows by this much per metre the capsule
     falls behind the scheduled speed (and falls as much per metre it runs ahead). A capsule
     held still under the cruise speed doubles κ̂ in 1 s, ten MPC steps (ln 2 / 0.008)."""
+    settle_deadband_m: float = 0.0005
+    """Along-path distance to the goal within which settling leaves the MPC its nominal
+    friction: a third of ``settle_tolerance_m``, about the estimate's noise, so the push is
+    not raised for what may be noise (the capsule would hunt about the goal)."""
+    settle_creep_m_s: float = 0.0005
+    """While settling, a capsule moving toward the goal at least this fast is getting there:
+    its push is not raised further (the localizer's speed noise is ~0.4 mm/s)."""
+    settle_adaptation_per_m_s: float = 700.0
+    """While settling, ln κ̂ grows by this much per second per metre that the capsule stands
+    outside the dead band without approaching: held 1 mm from the goal (0.5 mm out of the
+    band) κ̂ doubles in 2 s, held 2.5 mm from it in 0.5 s; held 0.7 mm or more from it, κ̂
+    reaches its upper bound within the 10 s settle timeout."""
     friction_scale_bounds: tuple[float, float] = (0.25, 4.0)
     """Range of κ̂, the estimated friction over the MPC's nominal: the scenarios' ×{0.5, 1, 2}
     widened by two each way (dry PVC under plain dragging holds at µ = 0.3–0.4 where the
@@ -156,6 +169,9 @@ class FollowerSettings:
             "min_normal_load_N",
             "capsule_mass_kg",
             "friction_adaptation_per_m",
+            "settle_deadband_m",
+            "settle_creep_m_s",
+            "settle_adaptation_per_m_s",
         ):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
@@ -255,6 +271,8 @@ class TrajectoryFollower:
         self._friction_scale = 1.0
         self._last_solve_t: float | None = None
         self._scheduled_speed_m_s = 0.0
+        self._settling = False
+        """Whether the reference has arrived (and the friction estimate was reset for it)."""
 
     @property
     def s_reference(self) -> float | None:
@@ -265,7 +283,9 @@ class TrajectoryFollower:
         """κ̂: the friction the MPC is told, over its nominal (1 at the start of a goal)."""
         return self._friction_scale
 
-    def _adapt_friction(self, t_s: float, velocity_m_s: FloatArray, travel: FloatArray) -> None:
+    def _adapt_friction(
+        self, t_s: float, velocity_m_s: FloatArray, travel: FloatArray, s_c: float
+    ) -> None:
         """Integral action for the MPC: adapt its friction to the capsule's shortfall.
 
         The MPC plans with the nominal friction; a contact that holds harder (a dry tube under
@@ -278,21 +298,38 @@ class TrajectoryFollower:
         ahead gives it back. Friction, unlike an additive push, never moves a capsule at rest
         in the model, so a large κ̂ only asks for more force. (The reference itself cannot
         serve: it never falls behind the capsule, so a lag against it only ever grows κ̂.)
+
+        Once the reference has arrived there is no schedule left; settling starts again from
+        the nominal friction (one learnt through the bends, where the lag is partly their
+        geometry, made the MPC push too hard for the last millimetres), and then κ̂ grows
+        while the contact holds the capsule outside ``settle_deadband_m`` of the goal without
+        it approaching (measured before: 7 of 65 Table III visits stopped 1.5–2.9 mm short,
+        where the nominal model's push no longer moved them, and timed out). Inside the dead
+        band the nominal friction is used again.
         """
         last, self._last_solve_t = self._last_solve_t, t_s
         if last is None:
             return
-        if self._s_ref == self.s_goal:
-            # The reference has arrived: no schedule is left to keep up with, and a friction
-            # learnt through the bends (the lag there is partly their geometry) makes the
-            # MPC push too hard for the last millimetres; settling uses the nominal model.
-            self._friction_scale = 1.0
-            return
         cfg = self.settings
-        shortfall = self._scheduled_speed_m_s - float(velocity_m_s @ travel)
         low, high = cfg.friction_scale_bounds
         log_scale = math.log(self._friction_scale)
-        log_scale += cfg.friction_adaptation_per_m * shortfall * (t_s - last)
+        if self._s_ref == self.s_goal:
+            if not self._settling:
+                self._settling = True
+                self._friction_scale = 1.0
+                return
+            # Along the travel: > 0 short of the goal, < 0 past it.
+            to_go = self._sign * (self.s_goal - s_c) * self.path.length_m
+            excess = abs(to_go) - cfg.settle_deadband_m
+            if excess <= 0.0:
+                self._friction_scale = 1.0
+                return
+            approach = math.copysign(1.0, to_go) * float(velocity_m_s @ travel)
+            if approach < cfg.settle_creep_m_s:
+                log_scale += cfg.settle_adaptation_per_m_s * excess * (t_s - last)
+        else:
+            shortfall = self._scheduled_speed_m_s - float(velocity_m_s @ travel)
+            log_scale += cfg.friction_adaptation_per_m * shortfall * (t_s - last)
         self._friction_scale = min(high, max(low, math.exp(log_scale)))
 
     def _advance_reference(self, s_c: float, dt: float) -> None:
@@ -375,7 +412,7 @@ class TrajectoryFollower:
             solved = True
             mpc_dt = self.mpc.config.dt_s
             self._next_solve_t = t_s + mpc_dt
-            self._adapt_friction(t_s, v, travel)
+            self._adapt_friction(t_s, v, travel, s_c)
             refs, vrefs = horizon_reference(
                 self.path,
                 self._s_ref,
@@ -386,7 +423,7 @@ class TrajectoryFollower:
                 cfg.decel_m_s2,
             )
             lift = 0.0 if self._placement is None else float(self._placement.achieved_force_N[2])
-            load = max(cfg.min_normal_load_N, cfg.capsule_mass_kg * GRAVITY_M_S2 - lift)
+            load = max(cfg.min_normal_load_N, abs(cfg.capsule_mass_kg * GRAVITY_M_S2 - lift))
             solution = self.mpc.solve(p, v, refs, vrefs, normal_load_N=load * self._friction_scale)
             self._force = solution.force_N
             self._last_success = solution.success

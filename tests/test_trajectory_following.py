@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
 from algorithms.actuation_force import ActuationStrategy
+from algorithms.constants import GRAVITY_M_S2
 from algorithms.mpc import RobustMPC
 from algorithms.path import path_from_points
 from algorithms.trajectory_following import (
@@ -80,8 +83,29 @@ def test_settling_at_the_goal_uses_the_nominal_friction() -> None:
     assert follower.friction_scale > 1.5
     # Next to the goal the reference arrives within a second; the estimate, learnt for
     # keeping up with a schedule that is now over, is dropped.
-    _run(follower, t + 0.02, 1.5, 0.0595, 0.0)
+    _run(follower, t + 0.02, 1.5, 0.0598, 0.0)
     assert follower.s_reference == 1.0
+    assert follower.friction_scale == 1.0
+
+
+def test_settling_pushes_harder_while_the_contact_holds_the_capsule_short() -> None:
+    follower = _follower()
+    # Held 2 mm short of the goal (at x = 60 mm): the reference brakes into the goal in
+    # √(2·2 mm / 2 mm/s²) = 1.4 s; from then on the estimate grows from the nominal.
+    t, _ = _run(follower, 0.0, 2.0, 0.058, 0.0)
+    assert follower.s_reference == 1.0
+    grown = follower.friction_scale
+    assert grown > 1.1
+    # Still held: ln κ̂ grows by 700 /(m·s) × (2 − 0.5) mm × 0.5 s, and the push with it.
+    t, held = _run(follower, t + 0.02, 0.5, 0.058, 0.0)
+    assert follower.friction_scale == pytest.approx(grown * np.exp(700 * 0.0015 * 0.5), rel=0.1)
+    assert held[-1] > held[0] > 0.0
+    # Moving in at 1 mm/s (faster than the 0.5 mm/s creep): no more push.
+    before = follower.friction_scale
+    t, _ = _run(follower, t + 0.02, 0.5, 0.058, 0.001)
+    assert follower.friction_scale == pytest.approx(before)
+    # Inside the dead band the nominal friction is back.
+    _run(follower, t + 0.02, 0.2, 0.0597, 0.0)
     assert follower.friction_scale == 1.0
 
 
@@ -108,3 +132,30 @@ def test_plain_dragging_follows_a_trajectory_in_a_dry_tube() -> None:
     result = run_tracking(scenario, "dma", seed=2, time_limit_s=40.0)
     assert result.reached, result
     assert result.final_error_m < 0.005
+
+
+def test_a_pull_stronger_than_the_weight_loads_the_roof(monkeypatch: pytest.MonkeyPatch) -> None:
+    # A light capsule (2 g: 19.6 mN) under the actuator's pull at 15 cm (tens of mN) is
+    # pressed on the lumen's roof with the difference, which the MPC's friction must see.
+    follower = _follower(capsule_mass_kg=0.002)
+    calls: list[tuple[float, float]] = []  # (the load given, the friction estimate then)
+    solve = follower.mpc.solve
+
+    def spy(*args: Any, **kwargs: Any) -> Any:
+        calls.append((kwargs["normal_load_N"], follower.friction_scale))
+        return solve(*args, **kwargs)
+
+    monkeypatch.setattr(follower.mpc, "solve", spy)
+    lifts = []
+    for k in range(20):
+        step = follower.step(
+            0.02 * k, np.array([-0.05, 0.0, 0.085]), np.zeros(3), np.array([1.0, 0, 0]), None
+        )
+        if step.solved:
+            lifts.append(float(step.achieved_force_N[2]))
+    weight = 0.002 * GRAVITY_M_S2
+    assert len(calls) == len(lifts) >= 3
+    # Each solve's load comes from the placement before it (the first has none yet).
+    for lift, (load, scale) in zip(lifts[:-1], calls[1:], strict=True):
+        assert lift > weight + 0.01, lift
+        assert load / scale == pytest.approx(lift - weight, rel=1e-9)
