@@ -388,13 +388,17 @@ async def test_host_silence_stops_the_motor(rig_factory: RigFactory, generation:
         await rig.motor.command_speed(1.0)
         await rig.wait(0.02)
     assert rig.motor.host_silence_stops == 0 and rig.sim.motor.mode == "speed"
+    # The silence runs from the host's last call, not from when its frame reached the drive
+    # (on a loaded host the frame can arrive tens of ms after the call).
+    last_call = rig.clock.now()
     await rig.motor.command_speed(1.0)
     await rig.wait(silence + SLACK_S + 0.05)
     assert rig.motor.host_silence_stops == 1
     assert rig.sim.motor.mode == "stopped" and rig.motor.state is DeviceState.ENABLED
     last_speed = max(t for t, data in rig.sim.requests if data[0] == rp.Command.SPEED)
     stop_t = max(t for t, data in rig.sim.requests if data[0] == rp.Command.MOTOR_STOP)
-    assert silence - 0.005 <= stop_t - last_speed <= silence + SLACK_S
+    assert last_call <= last_speed < stop_t
+    assert silence - 0.005 <= stop_t - last_call <= silence + SLACK_S
     await rig.motor.command_speed(1.0)  # the host is back: motion resumes
     assert rig.sim.motor.mode == "speed"
 
