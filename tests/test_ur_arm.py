@@ -290,7 +290,11 @@ async def test_a_lost_link_while_streaming_faults_the_arm(
     start = await arm.read_state()
     await _stream(arm, start.tcp_position_base_m, start.tcp_rotation_base, 0.02)
     fake.drop_connections()
-    with pytest.raises(DeviceFaultError, match="connection lost"):
+    # The worker reports the lost link ("connection lost"); or ur_rtde's own reconnect
+    # crashes it first (seen: status -11 inside "Robot is disconnected, reconnecting..."),
+    # and the fault carries its last words ("Lost connection to robot"). Either way the arm
+    # is faulted and says why: the reason the worker is a process of its own.
+    with pytest.raises(DeviceFaultError, match=r"connection lost|Lost connection to robot"):
         await _stream(arm, start.tcp_position_base_m, start.tcp_rotation_base, 2.0)
     assert arm.state is DeviceState.FAULT
     # ur_rtde's reconnect chatter ("Reconnecting...", partly on std::cout) reached stderr,
