@@ -302,3 +302,29 @@ async def test_a_dead_compute_worker_is_a_fault_and_the_worker_dies_with_the_dae
         )
         assert (await act(client, "start_insertion")).status_code == 200
     await until(lambda: not _alive(new_pid), 5.0, "the worker to end with the daemon")
+
+
+@pytest.mark.asyncio
+@pytest.mark.timeout(60)
+async def test_a_terminal_interrupt_is_the_daemons_to_handle_not_the_workers(
+    tmp_path: Path,
+) -> None:
+    # Ctrl-C in a terminal sends SIGINT to the whole process group, the worker included
+    # (a service manager's stop sends SIGTERM to all of it): the worker must not die of it
+    # (the daemon, shutting down in order, took its death for a fault), and it still ends
+    # with the daemon.
+    cfg = config(tmp_path)
+    async with running(cfg) as (client, station):
+        pid = _worker_pid(station)
+        await client.post("/api/lease", headers=OPERATOR)
+        await act(client, "calibrate")
+        os.kill(pid, signal.SIGINT)
+        os.kill(pid, signal.SIGTERM)
+        t_signal = station.clock.now()
+        await until(
+            lambda: station.estimate is not None and station.estimate.t_s > t_signal + 0.5,
+            20.0,
+            "localization from the worker after the signals",
+        )
+        assert _alive(pid) and station.workflow.latch is None
+    await until(lambda: not _alive(pid), 5.0, "the worker to end with the daemon")

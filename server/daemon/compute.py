@@ -32,6 +32,7 @@ import contextlib
 import logging
 import multiprocessing
 import os
+import signal
 import sys
 import threading
 from collections.abc import Callable, Sequence
@@ -209,6 +210,12 @@ def _serve(conn: Connection, handle: Callable[[str, tuple[Any, ...]], Any], afte
 
 def worker_main(loc: Connection, nav: Connection, navigator_config: NavigatorConfig) -> None:
     """The worker process's entry point (module level, for the spawn/forkserver start)."""
+    # Its life is its pipes': it ends when the daemon closes them or dies. A Ctrl-C in the
+    # terminal (SIGINT to the whole process group) or a service manager's SIGTERM to the
+    # group is the daemon's to handle; taken here, the worker died first and the daemon,
+    # shutting down in order, reported it as a fault.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     sys.setswitchinterval(_WORKER_SWITCH_INTERVAL_S)
     state = _WorkerState(navigator_config)
     thread = threading.Thread(
