@@ -348,6 +348,11 @@ class Navigator:
         if not self._paused:
             raise NavigationError("resume: not paused")
         self._paused = False
+        if self._visit is not None:
+            # A pause is the physician's hold, not a stall: progress is judged afresh from
+            # here (the next judgement makes a new mark).
+            self._visit.progress_best_m = math.inf
+            self._visit.progress_checked_t_s = -math.inf
 
     def finish_insertion(self, t_s: float) -> None:
         """INSERTION → PATH."""

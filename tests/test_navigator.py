@@ -336,3 +336,24 @@ def test_backward_ap_goes_back_along_the_lumen_to_a_goal_behind_a_u_turn() -> No
     # The actuator leads the capsule back toward the U-turn (+x), not on toward the entry.
     lead = step.command.center_m - end
     assert lead[0] > 0.005 and abs(lead[1]) < 0.5 * lead[0], lead
+
+
+def test_a_pause_is_not_a_stall() -> None:
+    nav = _inserted_navigator()
+    nav.generate_path()
+    nav.set_goals([0.5])
+    timeout = nav.config.progress_timeout_s
+    assert timeout is not None
+    p = np.array([0.05, 0.0, 0.09])
+    nav.start_withdrawal(20.0, "tf")
+    t = 20.0
+    for _ in range(10):
+        nav.step(t, _estimate(t, p), p + np.array([0.0, 0.0, 0.15]))
+        t += 0.5
+    nav.pause(t)
+    t += 2 * timeout  # held by the physician for twice the progress timeout
+    nav.resume(t)
+    for _ in range(10):
+        nav.step(t, _estimate(t, p), p + np.array([0.0, 0.0, 0.15]))
+        t += 0.5
+    assert not nav.results
