@@ -239,6 +239,17 @@ def test_backward_ap_stops_only_near_the_goal_once_it_is_passed() -> None:
     assert result.error_m == pytest.approx(0.0045, abs=1e-3)
 
 
+def _goal_50_mm_back() -> tuple[Navigator, float]:
+    """The recorded line's Navigator with one goal at s = 0.5 (x = 0), 50 mm back along the
+    path from x = 50 mm, where the tests put the capsule; and its progress timeout, s."""
+    nav = _inserted_navigator()
+    nav.generate_path()
+    nav.set_goals([0.5])
+    timeout = nav.config.progress_timeout_s
+    assert timeout is not None
+    return nav, timeout
+
+
 def _withdraw_with_capsule_at(nav: Navigator, method: str, xs: list[float], dt: float) -> float:
     """Steps a withdrawal with the capsule estimated at ``xs[k]`` (on the recorded line) at
     t = 20 + k·dt; returns the time after the last step."""
@@ -254,11 +265,7 @@ def _withdraw_with_capsule_at(nav: Navigator, method: str, xs: list[float], dt: 
 
 @pytest.mark.parametrize("method", ["backward-ap", "tf"])
 def test_an_autonomous_visit_with_no_progress_ends_as_failed(method: str) -> None:
-    nav = _inserted_navigator()
-    nav.generate_path()
-    nav.set_goals([0.5])  # 50 mm back along the path from where the capsule sits
-    timeout = nav.config.progress_timeout_s
-    assert timeout is not None
+    nav, timeout = _goal_50_mm_back()
     # Stuck 50 mm from the goal: the visit ends after the progress timeout, not before.
     t_end = _withdraw_with_capsule_at(nav, method, [0.05] * int(2 * timeout / 0.5), 0.5)
     [result] = nav.results
@@ -268,11 +275,7 @@ def test_an_autonomous_visit_with_no_progress_ends_as_failed(method: str) -> Non
 
 @pytest.mark.parametrize("method", ["backward-ap", "tf"])
 def test_slow_progress_toward_the_goal_is_not_a_stall(method: str) -> None:
-    nav = _inserted_navigator()
-    nav.generate_path()
-    nav.set_goals([0.5])
-    timeout = nav.config.progress_timeout_s
-    assert timeout is not None
+    nav, timeout = _goal_50_mm_back()
     # Toward the goal at 6 mm per progress timeout (the step is 5 mm) for three timeouts.
     speed = 1.2 * nav.config.progress_step_m / timeout
     xs = [0.05 - speed * 0.5 * k for k in range(int(3 * timeout / 0.5))]
@@ -282,11 +285,7 @@ def test_slow_progress_toward_the_goal_is_not_a_stall(method: str) -> None:
 
 
 def test_a_teleoperated_visit_is_never_ended_for_want_of_progress() -> None:
-    nav = _inserted_navigator()
-    nav.generate_path()
-    nav.set_goals([0.5])
-    timeout = nav.config.progress_timeout_s
-    assert timeout is not None
+    nav, timeout = _goal_50_mm_back()
     _withdraw_with_capsule_at(nav, "teleop", [0.05] * int(3 * timeout / 0.5), 0.5)
     assert not nav.results
 
@@ -339,11 +338,7 @@ def test_backward_ap_goes_back_along_the_lumen_to_a_goal_behind_a_u_turn() -> No
 
 
 def test_a_pause_is_not_a_stall() -> None:
-    nav = _inserted_navigator()
-    nav.generate_path()
-    nav.set_goals([0.5])
-    timeout = nav.config.progress_timeout_s
-    assert timeout is not None
+    nav, timeout = _goal_50_mm_back()
     p = np.array([0.05, 0.0, 0.09])
     nav.start_withdrawal(20.0, "tf")
     t = 20.0
