@@ -150,6 +150,13 @@ class FollowerSettings:
     outside the dead band without approaching: held 1 mm from the goal (0.5 mm out of the
     band) κ̂ doubles in 2 s, held 2.5 mm from it in 0.5 s; held 0.7 mm or more from it, κ̂
     reaches its upper bound within the 10 s settle timeout."""
+    max_step_gap_s: float = 0.25
+    """Longest time between two steps counted as time in control (five 20 Hz control
+    periods). Beyond it the follower was not stepped — a pause, a hold while localization was
+    lost — and the rest is time out of control: the reference does not run on, the friction
+    estimate does not integrate it (a minute's hold at the cruise speed's shortfall would
+    otherwise take it to its bound, and the first push after it would lurch), the actuator's
+    rate limit does not let it jump, and settling's clocks stop."""
     friction_scale_bounds: tuple[float, float] = (0.25, 4.0)
     """Range of κ̂, the estimated friction over the MPC's nominal: the scenarios' ×{0.5, 1, 2}
     widened by two each way (dry PVC under plain dragging holds at µ = 0.3–0.4 where the
@@ -172,6 +179,7 @@ class FollowerSettings:
             "settle_deadband_m",
             "settle_creep_m_s",
             "settle_adaptation_per_m_s",
+            "max_step_gap_s",
         ):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
@@ -332,6 +340,16 @@ class TrajectoryFollower:
             log_scale += cfg.friction_adaptation_per_m * shortfall * (t_s - last)
         self._friction_scale = min(high, max(low, math.exp(log_scale)))
 
+    def _skip_time(self, held_s: float) -> None:
+        """Leave ``held_s`` of time out of control out of the follower's clocks
+        (:attr:`FollowerSettings.max_step_gap_s`)."""
+        if self._last_solve_t is not None:
+            self._last_solve_t += held_s
+        if self._arrived_t is not None:
+            self._arrived_t += held_s
+        if self._inside_since is not None:
+            self._inside_since += held_s
+
     def _advance_reference(self, s_c: float, dt: float) -> None:
         cfg = self.settings
         length = self.path.length_m
@@ -383,7 +401,11 @@ class TrajectoryFollower:
             raise ValueError(f"velocity_m_s: expected 3 finite numbers, got {velocity_m_s!r}")
         if self._last_t is not None and t_s < self._last_t:
             raise ValueError(f"t_s: went backward ({t_s} < {self._last_t})")
-        dt = 0.0 if self._last_t is None else t_s - self._last_t
+        gap = 0.0 if self._last_t is None else t_s - self._last_t
+        held = max(0.0, gap - cfg.max_step_gap_s)
+        if held > 0.0:
+            self._skip_time(held)
+        dt = gap - held
         self._last_t = t_s
         s_c, path_distance = self.path.closest(p)
         if self._s_ref is None:

@@ -159,3 +159,35 @@ def test_a_pull_stronger_than_the_weight_loads_the_roof(monkeypatch: pytest.Monk
     for lift, (load, scale) in zip(lifts[:-1], calls[1:], strict=True):
         assert lift > weight + 0.01, lift
         assert load / scale == pytest.approx(lift - weight, rel=1e-9)
+
+
+def test_time_out_of_control_is_not_integrated() -> None:
+    # Held still mid-cruise for 0.5 s of steps, then not stepped for 60 s (a pause, or a hold
+    # while localization was lost), then stepped again: the friction estimate does not take
+    # the minute as a shortfall, and the reference does not run on.
+    follower = _follower()
+    t, _ = _run(follower, 0.0, 0.5, -0.05, 0.0)
+    scale, s_ref = follower.friction_scale, follower.s_reference
+    assert scale is not None and s_ref is not None
+    gap = follower.settings.max_step_gap_s
+    _run(follower, t + 60.0, 0.1, -0.05, 0.0)
+    # At most the allowed gap and the steps after it count: ln κ̂ grows by 87 /m × 8 mm/s
+    # per second of them, not of the minute (that would be the bound, 4).
+    assert follower.friction_scale <= scale * np.exp(87 * 0.008 * (gap + 0.2)) < 4.0
+    assert follower.s_reference is not None
+    assert (follower.s_reference - s_ref) * follower.path.length_m <= 0.008 * (gap + 0.2)
+
+
+def test_a_hold_while_settling_does_not_time_the_settling_out() -> None:
+    follower = _follower()
+    # 2 mm short of the goal, outside the band: the reference arrives within 1.4 s and the
+    # follower is settling, not settled.
+    t, _ = _run(follower, 0.0, 2.0, 0.058, 0.0)
+    assert follower.s_reference == 1.0
+    timeout = follower.settings.settle_timeout_s
+    p = np.array([0.058, 0.0, 0.085])
+    step = follower.step(t + 2 * timeout, p, np.zeros(3), np.array([1.0, 0, 0]), None)
+    assert not step.done, step.reason
+    # The settle timeout still runs in control: it ends the visit a timeout after arrival.
+    t_end, _ = _run(follower, t + 2 * timeout + 0.02, timeout, 0.058, 0.0)
+    assert follower.step(t_end + 0.02, p, np.zeros(3), np.array([1.0, 0, 0]), None).done
