@@ -195,13 +195,6 @@ class SafetyConfig(_Strict):
     """An estimate below this quality counts as no estimate."""
     device_stale_s: float = Field(default=0.25, gt=0.0)
     """Arm or motor state older than this: a lost connection."""
-    host_stall_s: float = Field(default=0.05, gt=0.0)
-    """A watchdog tick this late means this process (or the machine under it) was away: the
-    ages it would measure are that pause, not the devices' silence, so the age checks (sensor
-    frames, arm and motor state, localization) are left to the next tick — never two ticks in
-    a row, so a host that is always late still has them judged every other tick. Measured on
-    the 2-vCPU VM: the hypervisor pauses the whole machine for up to 170 ms, which latched a
-    "sensor loss" a few seconds after `make run` once."""
     max_missed_control: int = Field(default=5, ge=1)
     """Consecutive missed control deadlines before a safe stop."""
     jog_deadman_s: float = Field(default=0.3, gt=0.0, le=2.0)

@@ -4,9 +4,7 @@ workspace and force rules; the setpoint shapers."""
 
 from __future__ import annotations
 
-import asyncio
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -16,12 +14,10 @@ from algorithms.magnetics import dipole_field
 from server.config import SafetyConfig
 from server.daemon.recorder import read_recording
 from server.daemon.safety import (
-    DEFERRED,
     AxisShaper,
     Limits,
     SafetySupervisor,
     SetpointShaper,
-    WatchInputs,
     max_dipole_force_N,
 )
 from tests.daemon.harness import BUS_ROTATOR, OPERATOR, PACE, act, config, running, until
@@ -192,41 +188,3 @@ def test_axis_shaper_turns_at_its_rate() -> None:
         axis = new
         steps += 1
     assert steps == math.ceil((math.pi / 2) / (0.5 * dt))
-
-
-def test_a_late_tick_leaves_the_age_checks_to_the_next_one() -> None:
-    sup = _supervisor(frame_age_s=0.15, host_stall_s=0.05)
-    inputs = WatchInputs(last_frame_t_s=1.0, arm_state_t_s=1.2, motor_state_t_s=1.2)
-    # 170 ms since the last frame, on a tick that ran 170 ms late (the machine was away).
-    assert sup.watch(1.17, inputs, moving=False, late_s=0.17) == DEFERRED
-    # The next tick judges, late or not: had the frames really stopped, it is a stop.
-    verdict = sup.watch(1.19, inputs, moving=False, late_s=0.17)
-    assert verdict.level == "stop" and "sensor loss" in verdict.reason
-    # On time, a stale frame is a stop at once.
-    assert sup.watch(1.21, inputs, moving=False).level == "stop"
-    # Errors are reported whenever the tick runs.
-    inputs.arm_error = "link down"
-    assert sup.watch(1.23, inputs, moving=False, late_s=0.2).level == "stop"
-
-
-@pytest.mark.asyncio
-async def test_a_pause_of_the_whole_host_is_not_a_sensor_loss(tmp_path: Path) -> None:
-    # The hypervisor pauses the whole machine for up to 170 ms (measured): every loop, the
-    # sensors' included, comes back late at once. Blocking the event loop does the same.
-    cfg = config(tmp_path)
-    frame_age_real_s = cfg.safety.frame_age_s / PACE
-    async with running(cfg) as (client, station):
-        await client.post("/api/lease", headers=OPERATOR)
-        assert (await act(client, "calibrate")).status_code == 200
-        for _ in range(6):
-            time.sleep(1.3 * frame_age_real_s)  # noqa: ASYNC251 - the whole process is away
-            await asyncio.sleep(0.3)
-            assert station.workflow.latch is None, station.workflow.latch
-        assert station.supervisor.deferred_age_checks >= 6
-        # A real sensor loss is still a stop.
-        sim = station.devices.sim
-        assert sim is not None
-        sim.inject("sensor_silence")
-        await until(lambda: station.workflow.latch is not None, 6.0 * PACE, "the latch")
-        assert station.workflow.latch is not None
-        assert "magnetometers" in station.workflow.latch.reason

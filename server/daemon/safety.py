@@ -41,14 +41,11 @@ def max_dipole_force_N(distance_m: float, m_a_Am2: float, m_c_Am2: float) -> flo
 
 @dataclass(frozen=True)
 class Verdict:
-    level: Literal["ok", "hold", "stop", "deferred"]
-    """"deferred": no judgement of the ages this tick (``SafetyConfig.host_stall_s``); what
-    the last one decided stands."""
+    level: Literal["ok", "hold", "stop"]
     reason: str = ""
 
 
 OK = Verdict("ok")
-DEFERRED = Verdict("deferred", "this tick ran late: its age checks are left to the next")
 
 
 @dataclass
@@ -90,9 +87,6 @@ class SafetySupervisor:
         self.start_t_s = start_t_s
         self.rejected = 0
         self.last_rejection: str | None = None
-        self.deferred_age_checks = 0
-        """Ticks whose age checks were left to the next tick (``host_stall_s``)."""
-        self._deferred = False
 
     # ------------------------------------------------------------------ targets
     def check_target(
@@ -139,17 +133,10 @@ class SafetySupervisor:
         return reason
 
     # ------------------------------------------------------------------ watchdogs
-    def watch(
-        self, now_s: float, inputs: WatchInputs, moving: bool, late_s: float = 0.0
-    ) -> Verdict:
-        """The station's verdict now. ``moving``: a phase that commands motion is running;
-        ``late_s``: how late this tick runs (``SafetyConfig.host_stall_s``)."""
+    def watch(self, now_s: float, inputs: WatchInputs, moving: bool) -> Verdict:
+        """The station's verdict now. ``moving``: a phase that commands motion is running."""
         cfg = self.config
         since = now_s - self.start_t_s
-        judge_ages = late_s <= cfg.host_stall_s or self._deferred
-        self._deferred = not judge_ages
-        if not judge_ages:
-            self.deferred_age_checks += 1
         if inputs.arm_error:
             return Verdict("stop", f"arm: {inputs.arm_error}")
         if inputs.arm_protective_stop:
@@ -160,13 +147,6 @@ class SafetySupervisor:
             return Verdict("stop", f"motor reports {', '.join(inputs.motor_errors)}")
         if inputs.sensor_error:
             return Verdict("stop", f"magnetometers: {inputs.sensor_error}")
-        if inputs.control_consecutive_missed >= cfg.max_missed_control:
-            return Verdict(
-                "stop",
-                f"control loop missed {inputs.control_consecutive_missed} deadlines in a row",
-            )
-        if not judge_ages:
-            return DEFERRED
         for name, t in (("arm", inputs.arm_state_t_s), ("motor", inputs.motor_state_t_s)):
             age = now_s - (t if t is not None else self.start_t_s)
             if age > cfg.device_stale_s and since > cfg.device_stale_s:
@@ -177,6 +157,11 @@ class SafetySupervisor:
         if frame_age > cfg.frame_age_s and since > cfg.frame_age_s:
             return Verdict(
                 "stop", f"magnetometers: newest frame is {frame_age * 1e3:.0f} ms old (sensor loss)"
+            )
+        if inputs.control_consecutive_missed >= cfg.max_missed_control:
+            return Verdict(
+                "stop",
+                f"control loop missed {inputs.control_consecutive_missed} deadlines in a row",
             )
         if moving:
             good = inputs.last_good_estimate_t_s

@@ -654,14 +654,11 @@ class Station:
             self.watch.moving_since_t_s = self.clock.now()
         elif not moving:
             self.watch.moving_since_t_s = None
-        now = self.clock.now()
-        verdict = self.supervisor.watch(now, self.watch, moving, late_s=now - t_s)
+        verdict = self.supervisor.watch(self.clock.now(), self.watch, moving)
         if verdict.level == "stop":
             await self.safe_stop("fault", verdict.reason)
         elif verdict.level == "hold":
             self.hold_reason = f"watchdog: {verdict.reason}"
-        elif verdict.level == "deferred":
-            pass  # the last judgement stands (a watchdog hold stays)
         elif self.hold_reason is not None and self.hold_reason.startswith("watchdog"):
             self.hold_reason = None
 
