@@ -147,7 +147,8 @@ class StorageConfig(_Strict):
 class GeometryConfig(_Strict):
     """The station's nominal geometry (the hardware's; the simulated station has its own).
 
-    Replace these with the results of ``capnav calibrate registration`` on the station.
+    The installer's measurements: the starting point of the actuator registration
+    (``POST /api/workflow/register``), whose result the station then uses and stores.
     """
 
     base_position_m: tuple[float, float, float] = (0.0, 0.48, 0.12)

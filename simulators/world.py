@@ -118,6 +118,9 @@ class World:
         )
         self._rows = np.zeros((_HISTORY_CAPACITY, 16))
         self._count = 0
+        self.capsule_removed = False
+        """The capsule is out of the tube (an actuator registration): the array does not see
+        it and the actuator does not pull it; it waits where it was for its return."""
 
     # ------------------------------------------------------------------ state
     @property
@@ -155,7 +158,10 @@ class World:
         # Everything is recorded at the step's start, the instant the capsule's step acted
         # on: its pose then (pose_floats) and the actuator's then, which drives the step.
         pose = self.actuator_pose()
-        self.capsule.step(dt, pose.center_m, pose.moment_Am2)
+        if self.capsule_removed:
+            self.capsule.step(dt, None, None)
+        else:
+            self.capsule.step(dt, pose.center_m, pose.moment_Am2)
         self._record(t, self.capsule.pose_floats, pose)
         self.arm.step(dt)
         self.motor.step(dt)
@@ -214,8 +220,9 @@ class World:
         moment -= np.einsum("ij,ij->i", moment, axis)[:, None] * axis
         moment /= np.sqrt(np.einsum("ij,ij->i", moment, moment))[:, None]
         positions = np.tile(self.sensors.true_positions_m, (frames, 1))
-        field = self.ring.field_unchecked(positions - blended[:, _POS], axis, moment)
-        field += dipole_field(positions - blended[:, _ACT], blended[:, _AMOM])
+        field = dipole_field(positions - blended[:, _ACT], blended[:, _AMOM])
+        if not self.capsule_removed:
+            field += self.ring.field_unchecked(positions - blended[:, _POS], axis, moment)
         n = self.sensors.n_sensors
         return self.sensors.read_fields(
             frame_t_s, sample_t.reshape(frames, n), field.reshape(frames, n, 3)

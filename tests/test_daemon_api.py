@@ -34,7 +34,7 @@ from tests.daemon.harness import (
 # state machine: the daemon's own list must agree with it).
 ALLOWED = {
     "idle": {"calibrate", "abort"},
-    "ready": {"calibrate", "start_insertion", "abort"},
+    "ready": {"calibrate", "register", "start_insertion", "abort"},
     "insertion": {"pause", "finish_insertion", "abort"},
     "insertion-paused": {"resume", "finish_insertion", "abort"},
     "estop": {"abort", "acknowledge"},

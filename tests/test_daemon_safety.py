@@ -344,6 +344,23 @@ def test_localization_while_moving_is_judged_on_the_clock() -> None:
     assert verdict.level == "hold" and "localization" in verdict.reason
 
 
+def test_a_motion_without_the_capsule_is_watched_as_motion_but_not_for_localization() -> None:
+    """The actuator registration: the arm moves, the capsule is away."""
+    sup = _watched(frame_age_s=0.4, host_stall_s=0.05, max_host_stall_s=0.5)
+    inputs = _moving_inputs()
+    inputs.last_good_estimate_t_s = None  # nothing localized, ever
+    sup.note_tick(1.0)
+    verdict = sup.watch(1.0, inputs, moving=True)
+    assert verdict.level == "hold" and "localization" in verdict.reason
+    sup = _watched(frame_age_s=0.4, host_stall_s=0.05, max_host_stall_s=0.5)
+    sup.note_tick(1.0)
+    assert sup.watch(1.0, inputs, moving=True, localized=False).level == "ok"
+    # A stall longer than the frame age still stops it, as any motion.
+    sup.note_tick(1.45)
+    verdict = sup.watch(1.45, inputs, moving=True, localized=False)
+    assert verdict.level == "stop" and "while moving" in verdict.reason
+
+
 def test_without_a_watch_period_there_is_no_stall_accounting() -> None:
     sup = _supervisor()
     inputs = WatchInputs(last_frame_t_s=1.0, arm_state_t_s=1.0, motor_state_t_s=1.0)

@@ -91,6 +91,38 @@ def test_a_quiet_array_reads_magpylibs_field_of_the_true_magnets() -> None:
     assert np.abs(frame.B_T - expected).max() <= 0.5 * lsb + 1e-4 * np.abs(expected).max()
 
 
+def test_a_removed_capsule_is_neither_seen_by_the_array_nor_pulled_by_the_actuator() -> None:
+    """An actuator registration takes the capsule out: the array reads the actuator alone
+    (magpylib's sphere), and the capsule, where the actuator would drag it, stays put."""
+    world = World(load_scenario("pvc-straight"), Actuation.DMA, seed=0)
+    quiet = _quiet("pvc-straight")
+    quiet.capsule_removed = True
+    frame = quiet.advance_to(0.2)[-1]
+    actuator = quiet.actuator_pose()
+    diameter = quiet.scenario.physics.actuator_diameter_mm * 1e-3
+    sphere = magpy.magnet.Sphere(
+        position=actuator.center_m,
+        diameter=diameter,
+        polarization=MU0 * actuator.moment_Am2 / (math.pi * diameter**3 / 6.0),
+    )
+    expected = magpy.getB(sphere, quiet.sensors.true_positions_m)
+    lsb = quiet.scenario.sensors.lsb_uT * 1e-6
+    assert np.abs(frame.B_T - expected).max() <= 0.5 * lsb
+    # The actuator 15 cm above the capsule and leaning ahead: it pulls the capsule present ...
+    start = world.capsule.state().position
+    lead = start + np.array([0.06, 0.0, 0.12])
+    position, rotation = world.kinematics.flange_for(lead, np.array([0.0, 1.0, 0.0]))
+    world.arm.servo_l(position, rotation)
+    twin = World(load_scenario("pvc-straight"), Actuation.DMA, seed=0)
+    twin.capsule_removed = True
+    twin.arm.servo_l(position, rotation)
+    world.advance_to(3.0, frames=False)
+    twin.advance_to(3.0, frames=False)
+    assert world.capsule.state().s_m > 0.005
+    # ... and not the one taken out (it only settles onto the wall under its weight).
+    assert twin.capsule.state().s_m == 0.0
+
+
 def test_the_actuator_dipole_follows_the_arm_pose_and_the_motor_angle() -> None:
     world = World(load_scenario("pvc-straight"), Actuation.RRMA, seed=0)
     before = world.actuator_pose()

@@ -26,6 +26,7 @@ from fastapi.responses import (
 
 from server.daemon.auth import Principal, bearer
 from server.daemon.compute import WorkerError
+from server.daemon.kinematics import registration_of
 from server.daemon.metrics import exposition
 from server.daemon.operations import OPERATIONS, OpResult, UnreadableBody, execute
 from server.daemon.recorder import Recorder
@@ -233,7 +234,12 @@ async def config(station: StationDep, who: Who) -> dict[str, Any]:
 
 @router.get("/api/calibration", tags=["config"])
 async def calibration(station: StationDep, who: Who) -> dict[str, Any]:
-    return {"calibrated": station.workflow.calibrated, "background": station.background_figures}
+    return {
+        "calibrated": station.workflow.calibrated,
+        "background": station.background_figures,
+        "registration": station.registration.as_dict(),
+        "actuator_geometry": registration_of(station.mapping.kinematics).as_dict(),
+    }
 
 
 @router.get("/api/audit", tags=["auth"])

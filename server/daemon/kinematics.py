@@ -3,24 +3,25 @@
 Forward: the arm's reported flange pose and the motor's reported angle give the actuator's
 dipole in the array frame (what the localizer needs, per sensor instant). Inverse: a
 Navigator :class:`~algorithms.actuation_force.ActuatorCommand` (magnet centre, shaft axis,
-motor target) gives a flange pose for ``servo_l`` and a motor command. Both use the nominal
-(calibrated) geometry, never a simulator's truth.
+motor target) gives a flange pose for ``servo_l`` and a motor command. Both use the geometry
+the station believes: the [geometry] keys (or the simulated station's nominal one) until a
+registration (:mod:`server.daemon.registration`) measures it, never a simulator's truth.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, Protocol
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from algorithms.actuation import nearest_turn
 from algorithms.actuation_force import ActuatorCommand, reversed_shaft
+from algorithms.calibration import ActuatorRegistration
 from server.config import GeometryConfig
 from simulators.actuator import ActuatorKinematics, MagnetPose
-from simulators.parameters import ArmParams, PhysicsParams, SensorParams
 
 FloatArray = NDArray[np.float64]
 
@@ -43,20 +44,203 @@ class MotorTarget:
     max_speed_rad_s: float
 
 
-def nominal_kinematics(geometry: GeometryConfig) -> ActuatorKinematics:
-    """Nominal geometry for the hardware station: every error spread is zero, so the "true"
-    and "reported" poses of :class:`ActuatorKinematics` coincide."""
-    # |m| = Br·V/µ0 with Br 1.3 T: V = |m|·µ0/Br; the sphere's diameter follows.
-    volume = geometry.actuator_moment_Am2 * 4e-7 * math.pi / 1.3
-    diameter_mm = 2e3 * (3.0 * volume / (4.0 * math.pi)) ** (1.0 / 3.0)
-    physics = PhysicsParams(
-        magnet_offset_mm=geometry.magnet_offset_m * 1e3, actuator_diameter_mm=diameter_mm
+class ActuatorGeometry(Protocol):
+    """What the mapping needs of a geometry: the simulated station's nominal
+    :class:`~simulators.actuator.ActuatorKinematics`, or a :class:`RegisteredKinematics`."""
+
+    def reported_pose(
+        self,
+        flange_position_base: ArrayLike,
+        flange_rotation_base: ArrayLike,
+        motor_angle_rad: float,
+    ) -> MagnetPose: ...
+
+    def shaft_world(self, rotation_base: ArrayLike) -> FloatArray: ...
+
+    def flange_for(
+        self,
+        magnet_center_world: ArrayLike,
+        spin_axis_world: ArrayLike,
+        reference_rotation_base: ArrayLike | None = None,
+    ) -> tuple[FloatArray, FloatArray]: ...
+
+    def motor_angle_for(
+        self,
+        flange_rotation_base: ArrayLike,
+        moment_dir_world: ArrayLike,
+        near_rad: float | None = None,
+    ) -> float: ...
+
+
+class RegisteredKinematics:
+    """The actuator geometry of a registration, both ways (the model of
+    :mod:`algorithms.calibration`)::
+
+        c = R_b (p + R o) + t_b,    m = |m| R_b R T [cos(ψ + ψ0), sin(ψ + ψ0), 0],
+
+    with the spin axis ``R_b R T e_z``. Unlike the nominal geometry of
+    :class:`~simulators.actuator.ActuatorKinematics` (a base yawed about z, the magnet on the
+    flange z axis, no tilt, encoder zero on flange x), it holds everything a registration
+    measures: a base rotated about any axis, a magnet centre off the flange axis, a magnet
+    glued askew on its shaft (T) and the motor's zero (ψ0).
+
+    Parameters
+    ----------
+    registration : ActuatorRegistration
+    """
+
+    def __init__(self, registration: ActuatorRegistration) -> None:
+        self.registration = registration
+        self._base_rotation = registration.base_rotation
+        self._base_translation = registration.base_translation_m
+        self._offset = registration.magnet_offset_m
+        self._tilt = registration.tilt_rotation
+        self._motor_zero = float(registration.motor_zero_rad)
+        self._moment = float(registration.moment_Am2)
+
+    def reported_pose(
+        self,
+        flange_position_base: ArrayLike,
+        flange_rotation_base: ArrayLike,
+        motor_angle_rad: float,
+    ) -> MagnetPose:
+        """The actuator's dipole for a reported flange pose (base frame, m) and encoder angle
+        ψ (rad)."""
+        p = _vector(flange_position_base, "flange_position_base")
+        r = _rotation(flange_rotation_base, "flange_rotation_base")
+        spin_frame = self._base_rotation @ r @ self._tilt  # world from the magnet's spin frame
+        center = self._base_rotation @ (p + r @ self._offset) + self._base_translation
+        angle = float(motor_angle_rad) + self._motor_zero
+        moment = self._moment * (
+            math.cos(angle) * spin_frame[:, 0] + math.sin(angle) * spin_frame[:, 1]
+        )
+        return MagnetPose(center_m=center, moment_Am2=moment, spin_axis=spin_frame[:, 2].copy())
+
+    def shaft_world(self, rotation_base: ArrayLike) -> FloatArray:
+        """The magnet's spin axis (the shaft, with the registered tilt) of a flange rotation,
+        as a world direction (unit)."""
+        r = _rotation(rotation_base, "rotation_base")
+        axis: FloatArray = self._base_rotation @ (r @ self._tilt[:, 2])
+        return axis
+
+    def flange_for(
+        self,
+        magnet_center_world: ArrayLike,
+        spin_axis_world: ArrayLike,
+        reference_rotation_base: ArrayLike | None = None,
+    ) -> tuple[FloatArray, FloatArray]:
+        """The flange pose that puts the magnet centre on a point with its spin axis along a
+        direction (same contract as :meth:`~simulators.actuator.ActuatorKinematics.flange_for`:
+        the twist about the axis is the one closest to ``reference_rotation_base``).
+
+        The spin frame S = R T has its z column along R_bᵀ ŝ; and ‖Ref − R‖ = ‖Ref T − S‖
+        (T is a rotation), so the closest flange rotation is S closest to Ref T, then R = S Tᵀ.
+        """
+        center = _vector(magnet_center_world, "magnet_center_world")
+        axis = _vector(spin_axis_world, "spin_axis_world")
+        length = float(np.linalg.norm(axis))
+        if not length > 1e-12:
+            raise ValueError("spin_axis_world: must not be zero")
+        z = self._base_rotation.T @ (axis / length)
+        reference = (
+            np.eye(3)
+            if reference_rotation_base is None
+            else _rotation(reference_rotation_base, "reference_rotation_base")
+        )
+        spin_frame = _frame_about(z, reference @ self._tilt)
+        rotation = spin_frame @ self._tilt.T
+        position = (
+            self._base_rotation.T @ (center - self._base_translation) - rotation @ self._offset
+        )
+        return position, rotation
+
+    def motor_angle_for(
+        self,
+        flange_rotation_base: ArrayLike,
+        moment_dir_world: ArrayLike,
+        near_rad: float | None = None,
+    ) -> float:
+        """The encoder angle ψ (rad) that points the moment along a world direction (its part
+        along the spin axis ignored): in (−π, π], or the equivalent nearest ``near_rad``."""
+        r = _rotation(flange_rotation_base, "flange_rotation_base")
+        direction = _vector(moment_dir_world, "moment_dir_world")
+        local = (self._base_rotation @ r @ self._tilt).T @ direction
+        norm = float(np.linalg.norm(direction))
+        if norm == 0.0 or not math.hypot(local[0], local[1]) > 1e-9 * norm:
+            raise ValueError(
+                "moment_dir_world: has no component perpendicular to the shaft (it is zero "
+                "or along the spin axis)"
+            )
+        psi = math.remainder(math.atan2(local[1], local[0]) - self._motor_zero, 2.0 * math.pi)
+        if near_rad is not None:
+            if not math.isfinite(near_rad):
+                raise ValueError(f"near_rad: expected a finite angle, got {near_rad!r}")
+            psi += 2.0 * math.pi * round((near_rad - psi) / (2.0 * math.pi))
+        return psi
+
+
+def _vector(value: ArrayLike, name: str) -> FloatArray:
+    out = np.asarray(value, dtype=float)
+    if out.shape != (3,) or not np.isfinite(out).all():
+        raise ValueError(f"{name}: expected 3 finite coordinates, got {value!r}")
+    return out
+
+
+def _rotation(value: ArrayLike, name: str) -> FloatArray:
+    out = np.asarray(value, dtype=float)
+    if out.shape != (3, 3) or not np.isfinite(out).all():
+        raise ValueError(f"{name}: expected a finite 3 x 3 rotation matrix")
+    return out
+
+
+def _frame_about(z: FloatArray, reference: FloatArray) -> FloatArray:
+    """The rotation with unit z column ``z`` closest (Frobenius norm) to ``reference``."""
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x0 = helper - (helper @ z) * z
+    x0 /= np.linalg.norm(x0)
+    y0 = np.cross(z, x0)
+    # R = [x0 y0 z] Rz(φ), φ maximising tr(Refᵀ R).
+    phi = math.atan2(
+        reference[:, 0] @ y0 - reference[:, 1] @ x0, reference[:, 0] @ x0 + reference[:, 1] @ y0
     )
-    arm = ArmParams(base_position_m=geometry.base_position_m, base_yaw_deg=geometry.base_yaw_deg)
-    sensors = SensorParams(
-        arm_position_error_mm=0.0, arm_rotation_error_deg=0.0, actuator_moment_error_pct=0.0
+    c, s = math.cos(phi), math.sin(phi)
+    return np.column_stack((c * x0 + s * y0, c * y0 - s * x0, z))
+
+
+def nominal_registration(geometry: GeometryConfig) -> ActuatorRegistration:
+    """The [geometry] keys as a registration: the base yawed about z, the magnet on the
+    flange z axis, no tilt, the encoder's zero on flange x."""
+    yaw = math.radians(geometry.base_yaw_deg)
+    c, s = math.cos(yaw), math.sin(yaw)
+    return ActuatorRegistration(
+        base_rotation=np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]),
+        base_translation_m=np.array(geometry.base_position_m, dtype=float),
+        magnet_offset_m=np.array([0.0, 0.0, geometry.magnet_offset_m]),
+        shaft_tilt_rad=np.zeros(2),
+        motor_zero_rad=0.0,
+        moment_Am2=geometry.actuator_moment_Am2,
     )
-    return ActuatorKinematics(physics, arm, sensors, np.random.default_rng(0))
+
+
+def nominal_kinematics(geometry: GeometryConfig) -> RegisteredKinematics:
+    """The hardware station's geometry from its [geometry] keys (until it is registered)."""
+    return RegisteredKinematics(nominal_registration(geometry))
+
+
+def registration_of(geometry: ActuatorGeometry) -> ActuatorRegistration:
+    """The registration a geometry stands for (the starting point of a new registration)."""
+    if isinstance(geometry, RegisteredKinematics):
+        return geometry.registration
+    if isinstance(geometry, ActuatorKinematics):
+        return ActuatorRegistration(
+            base_rotation=geometry.nominal_base_rotation,
+            base_translation_m=geometry.nominal_base_translation,
+            magnet_offset_m=np.array([0.0, 0.0, geometry.offset_m]),
+            shaft_tilt_rad=np.zeros(2),
+            motor_zero_rad=0.0,
+            moment_Am2=geometry.nominal_moment_Am2,
+        )
+    raise TypeError(f"no registration for a {type(geometry).__name__}")
 
 
 class ActuatorMapping:
@@ -64,17 +248,22 @@ class ActuatorMapping:
 
     Parameters
     ----------
-    kinematics : ActuatorKinematics
-        Only its nominal methods are used (``reported_pose``, ``flange_for``,
-        ``motor_angle_for``).
+    kinematics : ActuatorGeometry
+        The geometry in force (nominal, or registered); :meth:`use` replaces it.
     max_motor_speed_rad_s : float
         Speed limit passed with position commands.
     """
 
-    def __init__(self, kinematics: ActuatorKinematics, max_motor_speed_rad_s: float) -> None:
+    def __init__(self, kinematics: ActuatorGeometry, max_motor_speed_rad_s: float) -> None:
         self.kinematics = kinematics
         self.max_motor_speed_rad_s = max_motor_speed_rad_s
         self._psi0: float | None = None
+
+    def use(self, kinematics: ActuatorGeometry) -> None:
+        """Put another geometry in force (a registration); the next position command starts
+        from the encoder."""
+        self.kinematics = kinematics
+        self._psi0 = None
 
     def pose(
         self, flange_position_base: FloatArray, flange_rotation_base: FloatArray, angle_rad: float

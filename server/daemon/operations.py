@@ -16,7 +16,7 @@ import math
 import sqlite3
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
@@ -25,6 +25,7 @@ from algorithms.navigator import NavigationError, WithdrawalMethod
 from drivers.errors import DriverError
 from server.daemon.auth import LeaseError, Principal
 from server.daemon.compute import WorkerError
+from server.daemon.registration import DEFAULT_HEIGHTS_M
 from server.daemon.station import Station
 from server.daemon.workflow import ACTIONS, GOAL_EDITS, IllegalActionError
 
@@ -41,6 +42,16 @@ class NoParams(Params):
 
 class CalibrateParams(Params):
     frames: int = Field(default=50, ge=10, le=1000)
+
+
+class RegisterParams(Params):
+    patient_and_capsule_away: bool
+    """The operator's confirmation: the arm carries the magnet over the whole array."""
+    frames_per_pose: int = Field(default=10, ge=1, le=200)
+    heights_m: list[Annotated[float, Field(gt=0.0, le=0.6)]] = Field(
+        default=list(DEFAULT_HEIGHTS_M), min_length=1, max_length=5
+    )
+    """Magnet-centre heights of the pose layers above the array, m."""
 
 
 @dataclass(frozen=True)
@@ -164,6 +175,20 @@ async def _calibrate(station: Station, who: Principal, p: CalibrateParams) -> di
         station.workflow.busy = None
     station.event("calibrated", f"background from {p.frames} frames")
     return result
+
+
+async def _register(station: Station, who: Principal, p: RegisterParams) -> dict[str, Any]:
+    station.workflow.require("register")
+    if not p.patient_and_capsule_away:
+        raise RefusedError(
+            409,
+            "register: the arm carries the magnet over the whole array; send "
+            "patient_and_capsule_away: true once the patient and the capsule are away",
+        )
+    try:
+        return station.start_registration(p.frames_per_pose, tuple(p.heights_m))
+    except ValueError as error:
+        raise RefusedError(409, f"register: {error}") from error
 
 
 async def _start_insertion(
@@ -403,6 +428,7 @@ OPERATIONS: dict[str, Operation] = {
     op.name: op
     for op in (
         Operation("calibrate", CalibrateParams, _calibrate, workflow=True),
+        Operation("register", RegisterParams, _register, workflow=True),
         Operation("start_insertion", StartInsertionParams, _start_insertion, workflow=True),
         Operation("pause", NoParams, _nav_call("pause"), workflow=True),
         Operation("resume", NoParams, _nav_call("resume"), workflow=True),

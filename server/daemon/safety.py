@@ -229,8 +229,12 @@ class SafetySupervisor:
         if self.stalls is not None:
             self.stalls.resync(now_s)
 
-    def watch(self, now_s: float, inputs: WatchInputs, moving: bool) -> Verdict:
-        """The station's verdict now. ``moving``: a phase that commands motion is running.
+    def watch(
+        self, now_s: float, inputs: WatchInputs, moving: bool, localized: bool | None = None
+    ) -> Verdict:
+        """The station's verdict now. ``moving``: a phase that commands motion is running;
+        ``localized`` (default: ``moving``): that motion needs the capsule's estimate (not so
+        for the actuator registration, which runs with the capsule away).
 
         With stall accounting (``watch_period_s``, and :meth:`note_tick` on every tick), the
         ages of the sensor frames and of the arm's and motor's state leave out the time the
@@ -285,7 +289,7 @@ class SafetySupervisor:
                 "stop",
                 f"control loop missed {inputs.control_consecutive_missed} deadlines in a row",
             )
-        if moving:
+        if moving if localized is None else localized:
             good = inputs.last_good_estimate_t_s
             since_t = inputs.moving_since_t_s if inputs.moving_since_t_s is not None else now_s
             lost_for = now_s - max(good if good is not None else -math.inf, since_t)

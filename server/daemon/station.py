@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from algorithms.calibration import BackgroundResult, capture_background
+from algorithms.calibration import ActuatorRegistration, BackgroundResult, capture_background
 from algorithms.localization import ArrayModel, Estimate
 from algorithms.localization.report_history import ActuatorReportHistory
 from algorithms.navigator import NavigatorConfig, NavigatorStep
@@ -48,9 +48,23 @@ from server.config import StationConfig
 from server.daemon.actuator_reports import ActuatorReport, ActuatorReporter
 from server.daemon.auth import ControlLease, TokenAuth
 from server.daemon.compute import ComputeWorker, RemoteNavigator, WorkerError
-from server.daemon.kinematics import ActuatorMapping, ArmTarget, MotorTarget, nominal_kinematics
+from server.daemon.kinematics import (
+    ActuatorGeometry,
+    ActuatorMapping,
+    ArmTarget,
+    MotorTarget,
+    RegisteredKinematics,
+    nominal_kinematics,
+)
 from server.daemon.loops import LoopStats, Mailbox, PeriodicLoop
 from server.daemon.recorder import Recorder, log_message, pose_in_frame
+from server.daemon.registration import (
+    Registration,
+    RegistrationAbortedError,
+    RegistrationProgress,
+    plan,
+    rejection_reason,
+)
 from server.daemon.safety import (
     AxisShaper,
     Limits,
@@ -115,6 +129,7 @@ class Station:
         self.clock: Clock = self.devices.clock
         self.real_clock = RealClock()
         sim = self.devices.sim
+        kinematics: ActuatorGeometry
         if sim is not None:
             kinematics = sim.world.kinematics
             arm_params = sim.world.arm_params
@@ -214,6 +229,9 @@ class Station:
         self._stops_done.set()
         self.localization_stats = LoopStats("localization", 100.0)
         self._capture: tuple[list[MagFrame], asyncio.Future[list[MagFrame]], int] | None = None
+        self.registration = RegistrationProgress()
+        """The last actuator registration of this run (or the stored one in force)."""
+        self._registration_task: asyncio.Task[None] | None = None
         self.compute = ComputeWorker(self.navigator_config, on_death=self._worker_died)
         self._model: ArrayModel | None = None
         self._last_snapshot: dict[str, Any] | None = None
@@ -306,6 +324,11 @@ class Station:
         """Actuators disabled first, then the loops, the sensors, the recorder and storage."""
         self.shutting_down = True
         self.halt_commands()
+        registering = self._registration_task
+        if registering is not None and not registering.done():
+            registering.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await registering
         for name, device in (("rotator", self.devices.rotator), ("arm", self.devices.arm)):
             with contextlib.suppress(DriverError):
                 if device.state is not DeviceState.DISCONNECTED:
@@ -358,8 +381,10 @@ class Station:
         self.supervisor.start_t_s = self.clock.now()
 
     def _restore(self) -> None:
-        """A stored background, and an examination the daemon stopped under."""
+        """A stored registration and background, and an examination the daemon stopped
+        under."""
         assert self.storage is not None
+        self._restore_registration()
         stored = self.storage.latest_calibration("background")
         if stored is not None:
             self._use_background(
@@ -476,10 +501,14 @@ class Station:
         )
         if self._capture is not None:
             collected, future, wanted = self._capture
-            collected.append(frame)
+            # A tick may bring several frames: the capture takes the first ``wanted``.
+            if len(collected) < wanted:
+                collected.append(frame)
             if len(collected) >= wanted and not future.done():
                 future.set_result(collected)
-        if self.tracker_ready:
+        if self.tracker_ready and self.workflow.busy != "register":
+            # While the actuator is registered the capsule is away: nothing to localize (a
+            # search for it would only fit the actuator's residual field).
             self.frames.post(frame)
 
     async def _localization_task(self) -> None:
@@ -817,7 +846,10 @@ class Station:
             self.watch.moving_since_t_s = now
         elif not moving:
             self.watch.moving_since_t_s = None
-        verdict = self.supervisor.watch(now, self.watch, moving)
+        # A registration moves the arm with the capsule away: watched as motion (the stall
+        # limit), with nothing to localize.
+        registering = self.workflow.busy == "register"
+        verdict = self.supervisor.watch(now, self.watch, moving or registering, localized=moving)
         if verdict.level == "stop":
             await self.safe_stop("fault", verdict.reason)
             self.supervisor.note_own_work(self.clock.now())
@@ -1021,13 +1053,7 @@ class Station:
                 for _ in range(frames)
             ]
         else:
-            loop = asyncio.get_running_loop()
-            future: asyncio.Future[list[MagFrame]] = loop.create_future()
-            self._capture = ([], future, frames)
-            try:
-                swept = await asyncio.wait_for(future, timeout=10.0)
-            finally:
-                self._capture = None
+            swept = await self.capture_frames(frames)
         B = np.stack([f.B_T for f in swept])
         usable = np.stack([f.usable for f in swept])
         result = capture_background(B, usable)
@@ -1050,6 +1076,152 @@ class Station:
             "noise_T": noise,
             "dead": np.flatnonzero(result.dead).tolist(),
         }
+
+    async def capture_frames(self, count: int) -> list[MagFrame]:
+        """The next ``count`` frames of the sensor loop (at most 10 s plus their own time)."""
+        if self._capture is not None:
+            raise RuntimeError("a frame capture is already running")
+        loop = asyncio.get_running_loop()
+        future: asyncio.Future[list[MagFrame]] = loop.create_future()
+        self._capture = ([], future, count)
+        try:
+            return await asyncio.wait_for(future, timeout=10.0 + count / 100.0)
+        finally:
+            self._capture = None
+
+    @property
+    def model(self) -> ArrayModel | None:
+        """The array model in force (None before a background is known)."""
+        return self._model
+
+    # ------------------------------------------------------------------ registration
+    def start_registration(
+        self, frames_per_pose: int, heights_m: tuple[float, ...]
+    ) -> dict[str, Any]:
+        """Plan the registration's poses and start it in the background (module
+        :mod:`server.daemon.registration`); the workflow is busy until it ends.
+
+        Raises
+        ------
+        ValueError
+            If a pose is not allowed or too few are reachable (nothing has moved).
+        """
+        poses = plan(self, heights_m)
+        self.registration = RegistrationProgress(state="running", poses=len(poses))
+        self.workflow.busy = "register"
+        self.estimate = None
+        if self.devices.sim is not None:
+            # What the operator does on the real station (_register puts it back).
+            self.devices.sim.world.capsule_removed = True
+        run = Registration(self, poses, frames_per_pose, self.registration)
+        self._registration_task = asyncio.get_running_loop().create_task(
+            self._register(run), name="capnav-registration"
+        )
+        self.event(
+            "registration",
+            f"started: {len(poses)} poses, {frames_per_pose} frames each",
+        )
+        return {"poses": len(poses), "frames_per_pose": frames_per_pose}
+
+    async def _register(self, run: Registration) -> None:
+        progress = self.registration
+        sim = self.devices.sim
+        try:
+            result = await run.run()
+        except RegistrationAbortedError as why:
+            progress.state, progress.message = "aborted", f"aborted: {why}"
+        except asyncio.CancelledError:
+            progress.state, progress.message = "aborted", "aborted: the daemon stopped"
+            raise
+        except Exception as error:  # a device that did not arrive, a failed fit
+            log.exception("registration failed")
+            progress.state, progress.message = "failed", f"failed: {error}"
+        else:
+            progress.figures = result.as_dict()
+            assert self._model is not None  # the fit needed it
+            reason = rejection_reason(result, self._model)
+            if reason is not None:
+                progress.state, progress.message = "rejected", f"not applied: {reason}"
+            else:
+                self.use_registration(result.registration, progress.figures, save=True)
+                progress.state, progress.message = (
+                    "applied",
+                    "applied: " + (result.summary().splitlines()[0]),
+                )
+        finally:
+            if sim is not None:
+                sim.world.capsule_removed = False
+            if progress.state != "applied":
+                self.halt_commands()
+                if self._model is not None and not self.shutting_down:
+                    # The capsule is back, wherever it was put: a fresh track.
+                    self._build_tracker(self._model)
+            progress.phase = ""
+            self.workflow.busy = None
+            if not self.shutting_down:
+                level = 2 if progress.state == "applied" else 3
+                self.event("registration", progress.message, level=level)
+
+    def use_registration(
+        self,
+        registration: ActuatorRegistration,
+        figures: dict[str, Any] | None,
+        save: bool,
+    ) -> None:
+        """Put a registration in force: the actuator mapping (both ways), and a new tracker,
+        whose carried actuator prior belonged to the old geometry."""
+        self.mapping.use(RegisteredKinematics(registration))
+        if save and self.storage is not None:
+            self.storage.save_calibration(
+                "registration",
+                {
+                    "station": self._setup_identity(),
+                    "registration": registration.as_dict(),
+                    "figures": figures,
+                },
+            )
+        if self._model is not None:
+            self._build_tracker(self._model)
+
+    def _setup_identity(self) -> dict[str, Any]:
+        """What a stored registration belongs to: the [geometry] keys it started from, or the
+        simulated world's scenario and seed. Another set-up must be registered anew."""
+        sim = self.devices.sim
+        if sim is not None:
+            return {"simulated": sim.scenario.name, "seed": self.config.simulation.seed}
+        g = self.config.geometry
+        return {
+            "base_position_m": list(g.base_position_m),
+            "base_yaw_deg": g.base_yaw_deg,
+            "magnet_offset_m": g.magnet_offset_m,
+        }
+
+    def _restore_registration(self) -> None:
+        assert self.storage is not None
+        stored = self.storage.latest_calibration("registration")
+        if stored is None:
+            return
+        if stored.get("station") != self._setup_identity():
+            self.event(
+                "registration",
+                "the stored registration is of another set-up ([geometry] keys or simulated "
+                "world changed): not used; register the actuator again",
+                level=3,
+            )
+            return
+        values = stored["registration"]
+        registration = ActuatorRegistration(
+            base_rotation=np.asarray(values["base_rotation"], float),
+            base_translation_m=np.asarray(values["base_translation_m"], float),
+            magnet_offset_m=np.asarray(values["magnet_offset_m"], float),
+            shaft_tilt_rad=np.asarray(values["shaft_tilt_rad"], float),
+            motor_zero_rad=float(values["motor_zero_rad"]),
+            moment_Am2=float(values["moment_Am2"]),
+        )
+        self.use_registration(registration, stored.get("figures"), save=False)
+        self.registration = RegistrationProgress(
+            state="applied", message="stored registration in force", figures=stored.get("figures")
+        )
 
     def _use_background(self, background_T: FloatArray, noise_T: float) -> None:
         model = ArrayModel(
@@ -1242,6 +1414,8 @@ class Station:
             "t_s": self.clock.now(),
             "examination_id": wf.examination_id,
             "calibrated": wf.calibrated,
+            "busy": wf.busy,
+            "registration": self.registration.as_dict(figures=False),
             "method": None if nav is None or nav.method is None else nav.method.value,
             "visit": None if nav is None else nav.current_visit,
             "visit_method": None

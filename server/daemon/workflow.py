@@ -19,6 +19,7 @@ from server.daemon.compute import RemoteNavigator
 
 ACTIONS: tuple[str, ...] = (
     "calibrate",
+    "register",
     "start_insertion",
     "pause",
     "resume",
@@ -114,6 +115,10 @@ class Workflow:
         nav = self.navigator
         rules: dict[str, tuple[tuple[str, ...], str]] = {
             "calibrate": (("idle", "ready"), "calibrate before an examination or after it"),
+            "register": (
+                ("ready",),
+                "register needs state ready (the background captured, no examination)",
+            ),
             "start_insertion": (("ready",), "start_insertion needs state ready"),
             "pause": (("insertion", "withdrawal"), "pause needs insertion or withdrawal"),
             "resume": (("insertion", "withdrawal"), "resume needs insertion or withdrawal"),

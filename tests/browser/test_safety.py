@@ -4,6 +4,7 @@ reason and an acknowledge action."""
 from __future__ import annotations
 
 import math
+from typing import Any
 
 from tests.browser.conftest import UI
 
@@ -47,6 +48,44 @@ def acknowledge(ui: UI) -> None:
     ack.click()
     ui.page.locator("#banner").wait_for(state="hidden")
     assert ui.state() not in ("estop", "fault")
+
+
+def test_registering_the_arm_asks_first_shows_its_progress_and_stop_ends_it(ui: UI) -> None:
+    """First in the module: the fresh station is idle, so nothing else holds the arm."""
+    ui.login()
+    ui.wait_enabled("calibrate")
+    ui.action_button("calibrate").click()
+    ui.wait_enabled("register")
+    # Declined: nothing is sent.
+    ui.page.once("dialog", lambda dialog: dialog.dismiss())
+    ui.action_button("register").click()
+    ui.page.wait_for_timeout(600)
+    assert ui.page.evaluate("window.capnav.ui.status.registration.state") == "none"
+    asked: list[str] = []
+
+    def accept(dialog: Any) -> None:
+        asked.append(dialog.message)
+        dialog.accept()
+
+    ui.page.once("dialog", accept)
+    ui.action_button("register").click()
+    ui.page.wait_for_function(
+        "document.querySelector('#step-hint').textContent.includes('Registering the arm: ')"
+    )
+    assert "patient and the capsule must be away" in asked[0]
+    ui.page.wait_for_function(
+        "document.querySelector('#step-hint').textContent.includes('pose 2 of')"
+    )
+    # While the arm is carried over the array nothing else starts.
+    assert ui.action_button("start_insertion").is_disabled()
+    ui.screenshot("08a-registering")
+    ui.page.locator("#estop").click()
+    ui.wait_state("estop", timeout_s=2)
+    ui.page.wait_for_function("window.capnav.ui.status.registration.state === 'aborted'")
+    ui.page.locator("#events", has_text="registration: aborted: estop").wait_for()
+    assert_stays_put(ui)
+    acknowledge(ui)
+    assert ui.state() == "ready"
 
 
 def test_stop_button_and_escape_key(ui: UI) -> None:

@@ -34,7 +34,7 @@ const PATH_STATES = new Set(["goals", "withdrawal", "complete"]);
 // Before an insertion starts there is nothing recorded to draw.
 const NO_TRAIL_STATES = new Set(["idle", "ready"]);
 const STEP_ACTIONS = {
-  insertion: ["calibrate", "start_insertion", "pause", "resume", "finish_insertion", "abort"],
+  insertion: ["calibrate", "register", "start_insertion", "pause", "resume", "finish_insertion", "abort"],
   path: ["generate_path", "abort", "end_examination"],
   goals: ["start_withdrawal", "abort", "end_examination"],
   withdrawal: [
@@ -43,6 +43,7 @@ const STEP_ACTIONS = {
 };
 const ACTION_LABELS = {
   calibrate: "Calibrate",
+  register: "Register arm",
   start_insertion: "Start insertion",
   pause: "Pause",
   resume: "Resume",
@@ -59,7 +60,9 @@ const ACTION_LABELS = {
 const STEP_HINTS = {
   insertion:
     "Insertion: calibrate first, with the capsule and the actuator's magnet away from the sensor array " +
-    "(it captures the background field). Automatic propulsion then pushes the capsule through the tube and records its positions. " +
+    "(it captures the background field). Once per set-up, with the patient and the capsule away, register the arm " +
+    "(it carries the magnet over the array and measures where it really is). " +
+    "Automatic propulsion then pushes the capsule through the tube and records its positions. " +
     "Start, pause and resume as needed; finish when the capsule has reached the far end.",
   path: "Path: the recorded positions become a smooth path. Generate it.",
   goals:
@@ -556,6 +559,8 @@ function actionParams(action) {
     return params;
   }
   if (action === "set_method") return { method: $("method").value };
+  // Asked in CONFIRM before anything is sent.
+  if (action === "register") return { patient_and_capsule_away: true };
   return {};
 }
 
@@ -574,6 +579,9 @@ function showRefusal(text) {
 
 // Actions that cannot be undone ask first; a stop (abort, STOP) never does.
 const CONFIRM = {
+  register:
+    "Register the arm? It carries the magnet through 27 poses 18\u201330 cm above the whole sensor array " +
+    "for about two minutes. The patient and the capsule must be away from the array.",
   end_examination:
     "End this examination? It is closed for good (it stays in the history) and cannot be resumed.",
 };
@@ -583,7 +591,25 @@ function describeResult(action, data) {
     const dead = data.dead && data.dead.length ? `; dead: ${data.dead.join(", ")}` : "";
     return `${data.healthy} of ${data.sensors} sensors healthy, noise ${(data.noise_T * 1e6).toFixed(2)} µT${dead}`;
   }
+  if (action === "register" && data && data.poses !== undefined) {
+    return `started, ${data.poses} poses (its end is announced here)`;
+  }
   return "done";
+}
+
+const REGISTRATION_PHASES = {
+  moving: "moving to",
+  measuring: "measuring at",
+  returning: "returning from",
+  fitting: "fitting",
+};
+
+// While the arm is registered, the step hint follows it pose by pose.
+function registeringText(registration) {
+  if (!registration || registration.state !== "running") return "";
+  const phase = REGISTRATION_PHASES[registration.phase] || "starting";
+  const where = registration.phase === "fitting" ? "" : ` pose ${registration.pose} of ${registration.poses}`;
+  return `Registering the arm: ${phase}${where}. STOP ends it; nothing of it is then used.`;
 }
 
 async function runAction(action) {
@@ -747,7 +773,7 @@ function renderStatus() {
   $("step-hint").textContent = s.state === "complete"
     ? "Withdrawal complete: see the results. \u201cGo again\u201d returns to the goals; " +
       "\u201cEnd examination\u201d closes it (it stays in the history) for the next."
-    : STEP_HINTS[step];
+    : registeringText(s.registration) || STEP_HINTS[step];
   for (const box of document.querySelectorAll(".stepbox")) {
     box.hidden = !box.dataset.for.split(" ").includes(step);
   }

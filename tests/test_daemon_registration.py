@@ -1,0 +1,206 @@
+"""The actuator registration on the live (simulated) station: the arm visits the poses, the
+array measures the actuator alone, and the fitted geometry replaces one that is millimetres and
+a degree off, judged against the simulated world's true geometry."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from algorithms.localization import ArrayModel
+from algorithms.magnetics import dipole_field
+from server.config import StationConfig
+from server.daemon.kinematics import RegisteredKinematics
+from server.daemon.registration import rejection_reason
+from server.daemon.station import Station
+from simulators.actuator import ActuatorKinematics
+from tests.daemon.harness import OPERATOR, act, config, running, until
+
+HEIGHTS_M = [0.20, 0.27]
+"""Two layers of the pose grid (18 poses): the test's time; the default has three."""
+
+
+def _askew_station(directory: Path, **sections: dict[str, Any]) -> StationConfig:
+    """A simulated station whose arm is registered as badly as a tape measure does it: the
+    base 3 mm off on each axis, the magnet turned 1° on its shaft mount, |m| 2 % off."""
+    cfg = config(
+        directory,
+        safety={"max_speed_m_s": 0.15, "max_accel_m_s2": 1.0, "max_axis_rate_rad_s": 1.0},
+        **sections,
+    )
+    scenario = Path(cfg.simulation.scenario)
+    data = json.loads(scenario.read_text())
+    data["sensors"] = {
+        "arm_position_error_mm": 3.0,
+        "arm_rotation_error_deg": 1.0,
+        "actuator_moment_error_pct": 2.0,
+    }
+    scenario.write_text(json.dumps(data))
+    return cfg
+
+
+def _geometry_error(station: Station) -> tuple[float, float, float]:
+    """How far the station's belief is from the world's truth, over a spread of flange poses:
+    the largest magnet-centre error (m), spin-axis error (rad), and relative moment error."""
+    sim = station.devices.sim
+    assert sim is not None
+    truth: ActuatorKinematics = sim.world.kinematics
+    rng = np.random.default_rng(0)
+    worst = [0.0, 0.0, 0.0]
+    for _ in range(20):
+        center = np.array([0.0, 0.0, 0.2]) + rng.uniform(-0.1, 0.1, 3)
+        axis = np.array([0.0, 0.0, -1.0]) + rng.normal(0.0, 0.4, 3)
+        position, rotation = truth.flange_for(center, axis)
+        psi = float(rng.uniform(-math.pi, math.pi))
+        believed = station.mapping.pose(position, rotation, psi)
+        real = truth.true_pose(position, rotation, psi)
+        worst[0] = max(worst[0], float(np.linalg.norm(believed.center_m - real.center_m)))
+        cosine = float(believed.spin_axis @ real.spin_axis)
+        worst[1] = max(worst[1], math.acos(min(1.0, cosine)))
+        worst[2] = max(
+            worst[2],
+            float(np.linalg.norm(believed.moment_Am2 - real.moment_Am2))
+            / float(np.linalg.norm(real.moment_Am2)),
+        )
+    return worst[0], worst[1], worst[2]
+
+
+@pytest.mark.asyncio
+async def test_a_registration_replaces_a_tape_measured_geometry_and_is_kept(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    cfg = _askew_station(tmp_path)
+    async with running(cfg) as (client, station):
+        before = _geometry_error(station)
+        # The tape-measured geometry is millimetres and a degree off: far outside the
+        # localizer's prior on the actuator (0.2 mm, 0.1°).
+        assert before[0] > 2e-3 and before[1] > math.radians(0.5)
+        assert (await client.post("/api/lease", headers=OPERATOR)).status_code == 200
+        assert (await act(client, "calibrate")).status_code == 200
+        start = station.arm_state
+        assert start is not None
+        reply = await act(
+            client,
+            "register",
+            {"patient_and_capsule_away": True, "heights_m": HEIGHTS_M, "frames_per_pose": 5},
+        )
+        assert reply.status_code == 200, reply.text
+        assert reply.json()["poses"] == 18
+        status = (await client.get("/api/status", headers=OPERATOR)).json()
+        assert status["busy"] == "register" and status["registration"]["state"] == "running"
+        # Nothing else runs meanwhile.
+        refused = await act(client, "start_insertion")
+        assert refused.status_code == 409 and "register is in progress" in refused.text
+        sim = station.devices.sim
+        assert sim is not None and sim.world.capsule_removed
+        await until(lambda: station.registration.state != "running", 120.0, "the registration")
+        assert station.registration.state == "applied", station.registration.message
+        after = _geometry_error(station)
+        assert after[0] < 0.6e-3 and after[1] < math.radians(0.15) and after[2] < 0.005
+        assert isinstance(station.mapping.kinematics, RegisteredKinematics)
+        # The capsule is back, the arm where it started, the workflow free again.
+        assert not sim.world.capsule_removed and station.workflow.busy is None
+        assert station.stopped and station.arm_goal is None
+        back = station.arm_state
+        assert back is not None
+        assert np.linalg.norm(back.tcp_position_base_m - start.tcp_position_base_m) < 1e-3
+        calibration = (await client.get("/api/calibration", headers=OPERATOR)).json()
+        assert calibration["registration"]["figures"]["n_poses"] == 18
+        fitted = calibration["actuator_geometry"]
+        assert fitted == station.mapping.kinematics.registration.as_dict()
+    # A restart of the same set-up uses the stored registration.
+    async with running(cfg) as (client, station):
+        assert station.registration.state == "applied"
+        assert isinstance(station.mapping.kinematics, RegisteredKinematics)
+        assert station.mapping.kinematics.registration.as_dict() == fitted
+        assert _geometry_error(station) == pytest.approx(after)
+    # Another simulated world (seed) is another set-up: its stored registration is not used.
+    other = _askew_station(tmp_path, simulation={"seed": 2})
+    with caplog.at_level(logging.INFO, logger="server.daemon.station"):
+        async with running(other) as (client, station):
+            assert station.registration.state == "none"
+            assert not isinstance(station.mapping.kinematics, RegisteredKinematics)
+    assert any("registration is of another set-up" in r.getMessage() for r in caplog.records)
+
+
+@pytest.mark.asyncio
+async def test_a_registration_needs_a_background_and_the_operators_confirmation(
+    tmp_path: Path,
+) -> None:
+    async with running(config(tmp_path)) as (client, station):
+        assert (await client.post("/api/lease", headers=OPERATOR)).status_code == 200
+        body = {"patient_and_capsule_away": True}
+        refused = await act(client, "register", body)
+        assert refused.status_code == 409 and "register needs state ready" in refused.text
+        assert (await act(client, "calibrate")).status_code == 200
+        refused = await act(client, "register", {"patient_and_capsule_away": False})
+        assert refused.status_code == 409 and "patient_and_capsule_away: true" in refused.text
+        bad = await act(client, "register", {**body, "heights_m": [0.2, -0.1]})
+        assert bad.status_code == 422 and "heights_m" in bad.text
+        too_low = await act(client, "register", {**body, "heights_m": [0.10]})
+        assert too_low.status_code == 409 and "below the patient-plane limit" in too_low.text
+        assert station.registration.state == "none" and station.workflow.busy is None
+        assert station.arm_goal is None and station.stopped
+
+
+@pytest.mark.asyncio
+async def test_a_stop_during_a_registration_applies_nothing(tmp_path: Path) -> None:
+    async with running(_askew_station(tmp_path)) as (client, station):
+        assert (await client.post("/api/lease", headers=OPERATOR)).status_code == 200
+        assert (await act(client, "calibrate")).status_code == 200
+        nominal = station.mapping.kinematics
+        reply = await act(
+            client,
+            "register",
+            {"patient_and_capsule_away": True, "heights_m": HEIGHTS_M, "frames_per_pose": 5},
+        )
+        assert reply.status_code == 200, reply.text
+        await until(lambda: station.registration.pose >= 3, 60.0, "the third pose")
+        # The capsule is away: nothing is localized (no phantom capsule in the actuator's
+        # residual field).
+        assert station.estimate is None
+        stop = await client.post("/api/estop", headers=OPERATOR)
+        assert stop.status_code == 200
+        await until(lambda: station.registration.state != "running", 10.0, "the procedure's end")
+        assert station.registration.state == "aborted"
+        assert "estop" in station.registration.message
+        assert station.mapping.kinematics is nominal
+        sim = station.devices.sim
+        assert sim is not None and not sim.world.capsule_removed
+        assert station.workflow.busy is None and station.arm_goal is None
+
+
+def test_a_registration_is_refused_when_the_capsule_was_left_in_or_the_poses_are_too_few() -> None:
+    """The gate on the fit, on magpylib's fields of the actuator (tests/test_calibration)."""
+    from tests.test_calibration import SENSORS, SIGMA_T, _register, _registration_data, _truth
+
+    model = ArrayModel(
+        sensor_positions_m=SENSORS,
+        background_T=np.zeros_like(SENSORS),
+        noise_T=SIGMA_T,
+        capsule_moment_Am2=0.96,
+    )
+    poses, readings = _registration_data(_truth(), 3, 7)
+    usable = np.ones(readings.shape[:3], dtype=bool)
+    assert rejection_reason(_register(poses, readings, usable), model) is None
+    # The capsule forgotten in a tube 9 cm above the array: its field is in every frame.
+    capsule = dipole_field(SENSORS - np.array([0.02, 0.01, 0.09]), np.array([0.0, 0.96, 0.0]))
+    reason = rejection_reason(_register(poses, readings + capsule, usable), model)
+    assert reason is not None and "capsule left in" in reason
+    # Three poses straight down: the flange-frame unknowns and the base's are not separated.
+    few = [0, 5, 10]
+    sparse = type(poses)(
+        flange_positions_base=poses.flange_positions_base[few],
+        flange_rotations_base=poses.flange_rotations_base[few],
+        motor_angles_rad=poses.motor_angles_rad[few],
+        magnet_centers_m=poses.magnet_centers_m[few],
+        shaft_directions=poses.shaft_directions[few],
+    )
+    reason = rejection_reason(_register(sparse, readings[few], usable[few]), model)
+    assert reason is not None and ("condition" in reason or "known to" in reason), reason
