@@ -699,6 +699,19 @@ def load_scenario(name_or_path: str | os.PathLike[str]) -> Scenario:
         An unknown name or missing file (the message lists the built-ins), invalid JSON (with
         its line and column), or any malformed field.
     """
+    text, source = scenario_source(name_or_path)
+    return _parse_text(text, source)
+
+
+def scenario_source(name_or_path: str | os.PathLike[str]) -> tuple[str, str]:
+    """The text of a scenario (built-in by name, or a file) and where it came from
+    (``"builtin:<name>"`` or the path), as :func:`load_scenario` reads it.
+
+    Raises
+    ------
+    ScenarioError
+        An unknown name or a missing or unreadable file.
+    """
     text_name = os.fspath(name_or_path)
     builtins = builtin_scenarios()
     looks_like_name = (
@@ -710,7 +723,7 @@ def load_scenario(name_or_path: str | os.PathLike[str]) -> Scenario:
     if looks_like_name and text_name.removeprefix(_BUILTIN_PREFIX) in builtins:
         name = text_name.removeprefix(_BUILTIN_PREFIX)
         resource = _builtin_dir().joinpath(f"{name}.json")
-        return _parse_text(resource.read_text(encoding="utf-8"), f"{_BUILTIN_PREFIX}{name}")
+        return resource.read_text(encoding="utf-8"), f"{_BUILTIN_PREFIX}{name}"
     path = Path(text_name)
     if not path.is_file():
         what = "not a built-in scenario nor a file" if looks_like_name else "no such file"
@@ -721,7 +734,7 @@ def load_scenario(name_or_path: str | os.PathLike[str]) -> Scenario:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise ScenarioError(f"{text_name}: cannot be read ({exc})") from None
-    return _parse_text(text, text_name)
+    return text, text_name
 
 
 def parse_scenario(data: Mapping[str, Any], source: str) -> Scenario:

@@ -4,20 +4,25 @@ a degree off, judged against the simulated world's true geometry."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
+import threading
 from pathlib import Path
 from typing import Any
 
+import httpx
 import numpy as np
 import pytest
 
 from algorithms.localization import ArrayModel
 from algorithms.magnetics import dipole_field
 from server.config import StationConfig
+from server.daemon import registration as registration_module
+from server.daemon.compute import WorkerError
 from server.daemon.kinematics import RegisteredKinematics
-from server.daemon.registration import rejection_reason
+from server.daemon.registration import Registration, rejection_reason
 from server.daemon.station import Station
 from simulators.actuator import ActuatorKinematics
 from tests.daemon.harness import OPERATOR, act, config, running, until
@@ -120,8 +125,9 @@ async def test_a_registration_replaces_a_tape_measured_geometry_and_is_kept(
         assert isinstance(station.mapping.kinematics, RegisteredKinematics)
         assert station.mapping.kinematics.registration.as_dict() == fitted
         assert _geometry_error(station) == pytest.approx(after)
-    # Another simulated world (seed) is another set-up: its stored registration is not used.
-    other = _askew_station(tmp_path, simulation={"seed": 2})
+    # Another simulated world is another set-up: here the same scenario name and seed, but the
+    # file edited back to an arm without the errors. Its stored registration is not used.
+    other = config(tmp_path)
     with caplog.at_level(logging.INFO, logger="server.daemon.station"):
         async with running(other) as (client, station):
             assert station.registration.state == "none"
@@ -149,6 +155,61 @@ async def test_a_registration_needs_a_background_and_the_operators_confirmation(
         assert station.arm_goal is None and station.stopped
 
 
+async def _register_in_background(client: httpx.AsyncClient, heights_m: list[float]) -> None:
+    assert (await client.post("/api/lease", headers=OPERATOR)).status_code == 200
+    assert (await act(client, "calibrate")).status_code == 200
+    reply = await act(
+        client,
+        "register",
+        {"patient_and_capsule_away": True, "heights_m": heights_m, "frames_per_pose": 5},
+    )
+    assert reply.status_code == 200, reply.text
+
+
+@pytest.mark.asyncio
+async def test_a_stop_while_the_fit_runs_drops_its_result(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    fitting = threading.Event()
+    release = threading.Event()
+    fit = Registration._fit
+
+    def held_fit(self: Registration, measured: list[Any]) -> Any:
+        fitting.set()
+        release.wait(30.0)
+        return fit(self, measured)
+
+    monkeypatch.setattr(Registration, "_fit", held_fit)
+    async with running(_askew_station(tmp_path)) as (client, station):
+        nominal = station.mapping.kinematics
+        await _register_in_background(client, [0.22])
+        await until(fitting.is_set, 60.0, "the fit")
+        assert (await client.post("/api/estop", headers=OPERATOR)).status_code == 200
+        release.set()
+        await until(lambda: station.registration.state != "running", 30.0, "the end")
+        assert station.registration.state == "aborted", station.registration.message
+        assert station.mapping.kinematics is nominal
+        assert station.storage is not None
+        assert station.storage.latest_calibration("registration") is None
+
+
+@pytest.mark.asyncio
+async def test_an_arm_that_does_not_arrive_is_a_fault(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(registration_module, "POSE_TIMEOUT_S", 0.2)
+    async with running(_askew_station(tmp_path)) as (client, station):
+        await _register_in_background(client, HEIGHTS_M)
+        await until(lambda: station.registration.state != "running", 30.0, "the end")
+        assert station.registration.state == "failed"
+        assert "pose 1: the actuator did not arrive" in station.registration.message
+        await until(lambda: station.workflow.latch is not None, 5.0, "the fault")
+        latch = station.workflow.latch
+        assert latch is not None and latch.kind == "fault"
+        assert "registration: pose 1: the actuator did not arrive" in latch.reason
+        assert station.arm_goal is None and station.workflow.busy is None
+
+
 @pytest.mark.asyncio
 async def test_a_stop_during_a_registration_applies_nothing(tmp_path: Path) -> None:
     async with running(_askew_station(tmp_path)) as (client, station):
@@ -165,6 +226,12 @@ async def test_a_stop_during_a_registration_applies_nothing(tmp_path: Path) -> N
         # The capsule is away: nothing is localized (no phantom capsule in the actuator's
         # residual field).
         assert station.estimate is None
+
+        # The worker dies with the stop: no new tracker can be built afterwards.
+        def no_worker(model: Any) -> None:
+            raise WorkerError("worker gone")
+
+        station._build_tracker = no_worker  # type: ignore[method-assign]
         stop = await client.post("/api/estop", headers=OPERATOR)
         assert stop.status_code == 200
         await until(lambda: station.registration.state != "running", 10.0, "the procedure's end")
@@ -174,11 +241,19 @@ async def test_a_stop_during_a_registration_applies_nothing(tmp_path: Path) -> N
         sim = station.devices.sim
         assert sim is not None and not sim.world.capsule_removed
         assert station.workflow.busy is None and station.arm_goal is None
+        assert "in progress" not in (station.workflow.why_not("calibrate") or "")
 
 
 def test_a_registration_is_refused_when_the_capsule_was_left_in_or_the_poses_are_too_few() -> None:
     """The gate on the fit, on magpylib's fields of the actuator (tests/test_calibration)."""
-    from tests.test_calibration import SENSORS, SIGMA_T, _register, _registration_data, _truth
+    from tests.test_calibration import (
+        SENSORS,
+        SIGMA_T,
+        _nominal,
+        _register,
+        _registration_data,
+        _truth,
+    )
 
     model = ArrayModel(
         sensor_positions_m=SENSORS,
@@ -188,10 +263,18 @@ def test_a_registration_is_refused_when_the_capsule_was_left_in_or_the_poses_are
     )
     poses, readings = _registration_data(_truth(), 3, 7)
     usable = np.ones(readings.shape[:3], dtype=bool)
-    assert rejection_reason(_register(poses, readings, usable), model) is None
+    start = _nominal()  # 26 mm and 3° from the truth: an installer's guess
+    fitted = _register(poses, readings, usable)
+    assert rejection_reason(fitted, model, start) is None
+    # The same fit from a guess 8 cm away has found something else than the guess's station.
+    far = dataclasses.replace(
+        start, base_translation_m=start.base_translation_m + np.array([0.08, 0.0, 0.0])
+    )
+    reason = rejection_reason(fitted, model, far)
+    assert reason is not None and "moves the geometry" in reason
     # The capsule forgotten in a tube 9 cm above the array: its field is in every frame.
     capsule = dipole_field(SENSORS - np.array([0.02, 0.01, 0.09]), np.array([0.0, 0.96, 0.0]))
-    reason = rejection_reason(_register(poses, readings + capsule, usable), model)
+    reason = rejection_reason(_register(poses, readings + capsule, usable), model, start)
     assert reason is not None and "capsule left in" in reason
     # Three poses straight down: the flange-frame unknowns and the base's are not separated.
     few = [0, 5, 10]
@@ -202,5 +285,5 @@ def test_a_registration_is_refused_when_the_capsule_was_left_in_or_the_poses_are
         magnet_centers_m=poses.magnet_centers_m[few],
         shaft_directions=poses.shaft_directions[few],
     )
-    reason = rejection_reason(_register(sparse, readings[few], usable[few]), model)
+    reason = rejection_reason(_register(sparse, readings[few], usable[few]), model, start)
     assert reason is not None and ("condition" in reason or "known to" in reason), reason

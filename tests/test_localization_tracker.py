@@ -289,11 +289,33 @@ def test_a_garbage_frame_is_lost_then_recovered(scene: Scene) -> None:
     estimates = _run(Tracker(scene.model), scene, B)
     assert estimates[30].status is Status.LOST
     assert estimates[30].quality == 0.0
+    # Each frame says why it has no fresh estimate, and a tracked one says nothing.
+    assert estimates[29].failure is None
+    assert estimates[30].failure is not None and estimates[30].failure.startswith("search: ")
     np.testing.assert_array_equal(estimates[30].position_m, estimates[29].position_m)
     assert estimates[30].t_s == scene.t[30]
     assert estimates[31].status is Status.REINITIALISED
     assert all(e.status is Status.TRACKING for e in estimates[32:])
     assert np.linalg.norm(estimates[-1].position_m - scene.capsule[-1]) < scene.tolerance_m()
+
+
+def test_an_actuator_off_its_reported_pose_is_named_as_the_reason(scene: Scene) -> None:
+    """A stale registration: from frame 10 the arm reports the magnet 4 mm from where it is
+    (20 of the prior's σ). The fits that explain the data need a correction beyond the prior,
+    and the estimate says so."""
+    B = scene.noisy(11)
+    reported = scene.reported_center.copy()
+    reported[10:] += np.array([0.004, 0.0, 0.0])
+    tracker = Tracker(scene.model)
+    estimates = [
+        tracker.update(
+            scene.t[k], B[k], np.ones(80, dtype=bool), reported[k], scene.reported_moment[k]
+        )
+        for k in range(20)
+    ]
+    assert all(e.failure is None for e in estimates[1:10])
+    refused = [e.failure for e in estimates[10:] if e.failure is not None]
+    assert refused and all("actuator correction beyond its prior" in f for f in refused), refused
 
 
 def test_data_with_no_capsule_is_lost_with_no_made_up_pose(scene: Scene) -> None:
@@ -340,6 +362,7 @@ def test_too_few_usable_sensors_is_no_data(scene: Scene) -> None:
     usable[:5] = True
     e = tracker.update(scene.t[1], B[1], usable, scene.reported_center[1], scene.reported_moment[1])
     assert e.status is Status.NO_DATA and e.quality == 0.0 and e.sensors_used == 5
+    assert e.failure == "5 usable sensors"
     np.testing.assert_array_equal(e.position_m, first.position_m)
     e = tracker.update(
         scene.t[2],

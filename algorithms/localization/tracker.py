@@ -499,6 +499,19 @@ class Tracker:
             On wrong shapes, a non-finite time or actuator pose, or a time that does not
             increase.
         """
+        estimate = self._localize(t_s, B_T, usable, actuator_center_m, actuator_moment_Am2)
+        if self.last_failure is not None:
+            estimate = dataclasses.replace(estimate, failure=self.last_failure)
+        return estimate
+
+    def _localize(
+        self,
+        t_s: float,
+        B_T: ArrayLike,
+        usable: ArrayLike,
+        actuator_center_m: ArrayLike,
+        actuator_moment_Am2: ArrayLike,
+    ) -> Estimate:
         t, raw, mask, centers, moments = self._validate(
             t_s, B_T, usable, actuator_center_m, actuator_moment_Am2
         )

@@ -520,6 +520,10 @@ class Estimate:
         Corrected actuator moment (mean over the sweep), A·m².
     iterations : int
         LM iterations spent on this frame (all attempts).
+    failure : str or None
+        Why this frame's fit from the track was refused, or why there is no estimate
+        (``Tracker.last_failure``: e.g. "actuator correction beyond its prior", a residual or
+        a jump too large); None when the track's fit passed.
     """
 
     t_s: float
@@ -535,3 +539,4 @@ class Estimate:
     actuator_position_m: FloatArray
     actuator_moment_Am2: FloatArray
     iterations: int
+    failure: str | None = None

@@ -24,8 +24,9 @@ simulated station the capsule is taken out of the world for the duration):
 4. the fit runs off the event loop; it is put in force and stored only if it passes
    :func:`rejection_reason`.
 
-An e-stop, a fault, an abort or the daemon's shutdown ends the procedure at once: nothing
-measured is applied.
+An e-stop, a fault, an abort or the daemon's shutdown ends the procedure at once (while the
+fit runs too: its result is then dropped): nothing measured is applied. A device that does not
+arrive or hold still is a fault (the devices stopped, the reason latched).
 """
 
 from __future__ import annotations
@@ -40,10 +41,12 @@ from numpy.typing import NDArray
 
 from algorithms.actuation import nearest_turn
 from algorithms.calibration import (
+    ActuatorRegistration,
     CalibrationPoses,
     RegistrationResult,
     propose_calibration_poses,
     register_actuator,
+    rotation_angle_between,
 )
 from algorithms.localization import ArrayModel
 from server.daemon.kinematics import ArmTarget, MotorTarget, registration_of
@@ -77,10 +80,22 @@ sensors' own gain, alignment and placement errors, is ~2.4 µT (``capnav calibra
 registration``) [A]."""
 MAX_CONDITION = 1e4
 """Above this some combination of the parameters is not determined by the poses."""
+MAX_SHIFT_M = 0.05
+MAX_TURN_RAD = math.radians(10.0)
+MAX_MOMENT_CHANGE = 0.20
+"""How far a fit may move the geometry from the one it started from (base translation and
+magnet offset, base rotation and tilt, |m|): an installer's tape measure and eye, and a magnet's
+data sheet, are good to well within these; a fit beyond them has found something else (steel
+bending the field, a local minimum) [A]."""
 
 
 class RegistrationAbortedError(Exception):
     """The procedure was stopped (the message says by what); nothing is applied."""
+
+
+class RegistrationMotionError(RuntimeError):
+    """The arm or the motor did not do what the procedure asked (an obstruction, a device
+    that does not follow): a fault of the station."""
 
 
 @dataclass
@@ -158,11 +173,18 @@ def plan(station: Station, heights_m: tuple[float, ...]) -> list[PlannedPose]:
     return planned
 
 
-def rejection_reason(result: RegistrationResult, model: ArrayModel) -> str | None:
-    """Why a fit is not fit to be used, or None: the limits above, and standard errors of the
-    base translation and rotation within the localizer's prior on the actuator pose
-    (``model.actuator_position_sigma_m``, ``actuator_rotation_sigma_rad``), the error the
-    tracker absorbs."""
+def rejection_reason(
+    result: RegistrationResult, model: ArrayModel, start: ActuatorRegistration
+) -> str | None:
+    """Why a fit is not fit to be used, or None: the limits above (its change from ``start``,
+    the geometry it started from, included), and standard errors of the base translation and
+    rotation within the localizer's prior on the actuator pose
+    (``model.actuator_position_sigma_m``, ``actuator_rotation_sigma_rad``).
+
+    The standard errors bound the fit's noise, not its systematic error (the sensors' own
+    calibration residual): in simulation the registered magnet centre is 0.2–0.5 mm from the
+    truth, one to two of the prior's σ, which the tracker's actuator correction then absorbs.
+    """
     max_translation = model.actuator_position_sigma_m
     max_rotation = model.actuator_rotation_sigma_rad
     if not result.converged:
@@ -187,6 +209,24 @@ def rejection_reason(result: RegistrationResult, model: ArrayModel) -> str | Non
             f"base rotation known to {math.degrees(rotation):.3f}° only "
             f"(limit {math.degrees(max_rotation):.3f}°)"
         )
+    fitted = result.registration
+    shift = max(
+        float(np.linalg.norm(fitted.base_translation_m - start.base_translation_m)),
+        float(np.linalg.norm(fitted.magnet_offset_m - start.magnet_offset_m)),
+    )
+    turn = max(
+        rotation_angle_between(fitted.base_rotation, start.base_rotation),
+        rotation_angle_between(fitted.tilt_rotation, start.tilt_rotation),
+    )
+    change = abs(fitted.moment_Am2 / start.moment_Am2 - 1.0)
+    if shift > MAX_SHIFT_M or turn > MAX_TURN_RAD or change > MAX_MOMENT_CHANGE:
+        return (
+            f"the fit moves the geometry {shift * 1e3:.1f} mm, {math.degrees(turn):.2f}° and "
+            f"|m| by {change * 100:.1f} % from the one it started from (limits "
+            f"{MAX_SHIFT_M * 1e3:.0f} mm, {math.degrees(MAX_TURN_RAD):.0f}°, "
+            f"{MAX_MOMENT_CHANGE * 100:.0f} %): check the [geometry] keys and the area around the "
+            "array"
+        )
     return None
 
 
@@ -205,26 +245,42 @@ class Registration:
         self.frames_per_pose = frames_per_pose
         self.progress = progress
         self._epoch = station.command_epoch
-        self._nominal = registration_of(station.mapping.kinematics)
+        self.start = registration_of(station.mapping.kinematics)
+        """The geometry the registration starts from (the one in force)."""
 
     async def run(self) -> RegistrationResult:
-        """Measure every pose, return, fit. Raises :class:`RegistrationAbortedError` when stopped,
-        ``RuntimeError`` when a device does not arrive or does not hold still."""
+        """Measure every pose, return, fit.
+
+        Raises
+        ------
+        RegistrationAbortedError
+            When stopped (also while fitting: a stop then means the result is not wanted).
+        RegistrationMotionError
+            When a device does not arrive, does not hold still, or no frames come.
+        """
         station = self.station
         start = self._present_pose()
+        back: PlannedPose | None = None
+        if start is not None:
+            center, axis, angle = start
+            target = station.mapping.arm_target(center, axis, self._rotation_now())
+            reason = station.supervisor.check_target(target.center_m, target.position_base_m, None)
+            if reason is not None:
+                raise RegistrationAbortedError(f"the pose to return to is not allowed: {reason}")
+            back = PlannedPose(center, axis, angle, target)
         measured = []
         for i, pose in enumerate(self.poses):
             self.progress.pose = i + 1
             measured.append(await self._measure(pose))
         self.progress.phase = "returning"
-        if start is not None:
-            center, axis, angle = start
-            back = station.mapping.arm_target(center, axis, self._rotation_now())
-            await self._go(PlannedPose(center, axis, angle, back))
+        if back is not None:
+            await self._go(back)
         station.halt_commands()
         self._epoch = station.command_epoch
         self.progress.phase = "fitting"
-        return await asyncio.to_thread(self._fit, measured)
+        result = await asyncio.to_thread(self._fit, measured)
+        self._check()
+        return result
 
     # ------------------------------------------------------------------ motion
     def _check(self) -> None:
@@ -266,7 +322,7 @@ class Registration:
         while not self._arrived(pose, angle):
             self._check()
             if station.clock.now() > deadline:
-                raise RuntimeError(
+                raise RegistrationMotionError(
                     f"pose {self.progress.pose}: the actuator did not arrive within "
                     f"{POSE_TIMEOUT_S:.0f} s"
                 )
@@ -291,7 +347,12 @@ class Registration:
         await self._go(pose)
         self.progress.phase = "measuring"
         before = station.arm_state, station.motor_state
-        frames = await station.capture_frames(self.frames_per_pose)
+        try:
+            frames = await station.capture_frames(self.frames_per_pose)
+        except TimeoutError as error:
+            raise RegistrationMotionError(
+                f"pose {self.progress.pose}: no frames from the array"
+            ) from error
         self._check()
         after = station.arm_state, station.motor_state
         arm0, motor0 = before
@@ -305,7 +366,7 @@ class Registration:
             or turned > HELD_ANGLE_RAD
             or abs(motor1.angle_rad - motor0.angle_rad) > HELD_ANGLE_RAD
         ):
-            raise RuntimeError(
+            raise RegistrationMotionError(
                 f"pose {self.progress.pose}: the actuator moved while it was measured "
                 f"({moved * 1e3:.3f} mm, {math.degrees(turned):.3f}°, motor "
                 f"{math.degrees(abs(motor1.angle_rad - motor0.angle_rad)):.3f}°)"
@@ -331,7 +392,7 @@ class Registration:
             np.stack([m.usable for m in measured]),
             model.sensor_positions_m,
             model.noise_T,
-            self._nominal,
+            self.start,
             background_T=model.background_T,
         )
 

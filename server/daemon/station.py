@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
+import hashlib
 import logging
 import math
 import sqlite3
@@ -61,6 +63,7 @@ from server.daemon.recorder import Recorder, log_message, pose_in_frame
 from server.daemon.registration import (
     Registration,
     RegistrationAbortedError,
+    RegistrationMotionError,
     RegistrationProgress,
     plan,
     rejection_reason,
@@ -76,6 +79,7 @@ from server.daemon.storage import Storage
 from server.daemon.telemetry import Outgoing, TelemetryHub
 from server.daemon.workflow import IllegalActionError, Latch, Workflow
 from server.devices import StationDevices, build_devices
+from simulators.environments import scenario_source
 from simulators.parameters import ArmParams, MotorParams
 
 log = logging.getLogger(__name__)
@@ -1126,6 +1130,7 @@ class Station:
     async def _register(self, run: Registration) -> None:
         progress = self.registration
         sim = self.devices.sim
+        fault: str | None = None
         try:
             result = await run.run()
         except RegistrationAbortedError as why:
@@ -1133,13 +1138,16 @@ class Station:
         except asyncio.CancelledError:
             progress.state, progress.message = "aborted", "aborted: the daemon stopped"
             raise
-        except Exception as error:  # a device that did not arrive, a failed fit
+        except RegistrationMotionError as error:
+            progress.state, progress.message = "failed", f"failed: {error}"
+            fault = f"registration: {error}"
+        except Exception as error:  # the fit itself (the devices did what was asked)
             log.exception("registration failed")
             progress.state, progress.message = "failed", f"failed: {error}"
         else:
             progress.figures = result.as_dict()
             assert self._model is not None  # the fit needed it
-            reason = rejection_reason(result, self._model)
+            reason = rejection_reason(result, self._model, run.start)
             if reason is not None:
                 progress.state, progress.message = "rejected", f"not applied: {reason}"
             else:
@@ -1149,18 +1157,34 @@ class Station:
                     "applied: " + (result.summary().splitlines()[0]),
                 )
         finally:
-            if sim is not None:
-                sim.world.capsule_removed = False
-            if progress.state != "applied":
-                self.halt_commands()
-                if self._model is not None and not self.shutting_down:
-                    # The capsule is back, wherever it was put: a fresh track.
-                    self._build_tracker(self._model)
+            # First what must hold whatever else fails below: the workflow free, the capsule
+            # back in the simulated world, no motion commanded.
             progress.phase = ""
             self.workflow.busy = None
-            if not self.shutting_down:
-                level = 2 if progress.state == "applied" else 3
-                self.event("registration", progress.message, level=level)
+            if sim is not None:
+                sim.world.capsule_removed = False
+            self.halt_commands()
+        if self.shutting_down:
+            return
+        if fault is not None:
+            # A device that did not follow (an obstruction?): stopped, latched, said.
+            await self.safe_stop("fault", fault)
+        else:
+            await self.stop_devices()
+        if progress.state != "applied":
+            # The capsule is back, wherever it was put: a fresh track.
+            self._rebuild_tracker()
+        level = 2 if progress.state == "applied" else 3
+        self.event("registration", progress.message, level=level)
+
+    def _rebuild_tracker(self) -> None:
+        if self._model is None or not self.compute.alive:
+            return
+        try:
+            self._build_tracker(self._model)
+        except WorkerError as error:
+            # The worker's death is a fault of its own (_worker_died).
+            log.warning("no new tracker: %s", error)
 
     def use_registration(
         self,
@@ -1169,8 +1193,12 @@ class Station:
         save: bool,
     ) -> None:
         """Put a registration in force: the actuator mapping (both ways), and a new tracker,
-        whose carried actuator prior belonged to the old geometry."""
+        whose carried actuator prior belonged to the old geometry. The force limit takes the
+        larger of the configured and the measured |m|."""
         self.mapping.use(RegisteredKinematics(registration))
+        moment = max(self.limits.actuator_moment_Am2, registration.moment_Am2)
+        self.limits = dataclasses.replace(self.limits, actuator_moment_Am2=moment)
+        self.supervisor.limits = self.limits
         if save and self.storage is not None:
             self.storage.save_calibration(
                 "registration",
@@ -1180,20 +1208,31 @@ class Station:
                     "figures": figures,
                 },
             )
-        if self._model is not None:
-            self._build_tracker(self._model)
+        self._rebuild_tracker()
 
     def _setup_identity(self) -> dict[str, Any]:
-        """What a stored registration belongs to: the [geometry] keys it started from, or the
-        simulated world's scenario and seed. Another set-up must be registered anew."""
-        sim = self.devices.sim
-        if sim is not None:
-            return {"simulated": sim.scenario.name, "seed": self.config.simulation.seed}
+        """What a stored registration belongs to: the array's sensor layout and the geometry
+        keys it started from, or the simulated world (its scenario's text, seed and capsule).
+        A change to any of them is another set-up, to be registered anew; a base re-bolted or
+        a magnet remounted without a config change cannot be seen here (deploy/daemon.md)."""
+        if self.devices.sim is not None:
+            sim = self.config.simulation
+            text, _ = scenario_source(sim.scenario)
+            return {
+                "simulated": hashlib.sha256(text.encode("utf-8")).hexdigest(),
+                "seed": sim.seed,
+                "actuation": sim.actuation,
+            }
         g = self.config.geometry
+        layout = np.round(np.asarray(self.devices.magnetometers.sensor_positions_m), 6)
         return {
-            "base_position_m": list(g.base_position_m),
-            "base_yaw_deg": g.base_yaw_deg,
-            "magnet_offset_m": g.magnet_offset_m,
+            "sensor_layout": hashlib.sha256(layout.tobytes()).hexdigest(),
+            "geometry": {
+                "base_position_m": list(g.base_position_m),
+                "base_yaw_deg": g.base_yaw_deg,
+                "magnet_offset_m": g.magnet_offset_m,
+                "actuator_moment_Am2": g.actuator_moment_Am2,
+            },
         }
 
     def _restore_registration(self) -> None:
@@ -1496,4 +1535,5 @@ def _estimate_dict(est: Estimate) -> dict[str, Any]:
         "quality": float(est.quality),
         "status": str(est.status),
         "sensors_used": est.sensors_used,
+        "failure": est.failure,
     }

@@ -70,6 +70,9 @@ SCENARIO = {
     "sensors": {},
 }
 SCENARIO_START_M = [c / 1000 for c in SCENARIO["centerline_mm"][0]]  # type: ignore[index]
+MIN_INSERTION_SAMPLES = 10
+"""An insertion the API helper finishes has recorded at least this many positions (the path
+needs 5)."""
 INSERTION_DONE_X_M = 0.0
 """The physician finishes the insertion when the capsule's estimate has come 30 mm, half-way
 (the capsule is 35 mm long: its centre cannot reach the very end)."""
@@ -219,6 +222,15 @@ class Daemon:
         self.wait(
             lambda s: s["estimate"] is not None and s["estimate"]["position_m"][0] > x_end,
             f"the capsule {advance_m * 1000:.0f} mm in",
+            INSERTION_TIMEOUT_S,
+        )
+        # The capsule stays where an earlier test left it (it may be that far in already):
+        # the insertion also has to record enough for a path.
+        self.wait(
+            lambda s: (
+                len(self.request("GET", "/api/insertion")[1]["points_m"]) >= MIN_INSERTION_SAMPLES
+            ),
+            f"{MIN_INSERTION_SAMPLES} recorded insertion samples",
             INSERTION_TIMEOUT_S,
         )
         self.act("finish_insertion")

@@ -932,8 +932,11 @@ function renderReadouts(e, a, t) {
     ? `stopped (${stopped === "estop" ? "e-stop" : "fault"})`
     : f && f.mode ? `${f.mode}${hold}` : hold ? hold.trim() : "—";
   renderGoalDistance(e);
+  // Without an estimate, why: the localizer's reason (a stale actuator registration shows as
+  // "actuator correction beyond its prior").
+  const why = e && e.failure && (e.status === "lost" || e.status === "no_data") ? ` (${e.failure})` : "";
   $("ro-loc").textContent = e
-    ? `${e.status}, residual ${e.residual_T !== null ? (e.residual_T * 1e6).toFixed(2) : "—"} µT, quality ${e.quality !== null ? e.quality.toFixed(2) : "—"}`
+    ? `${e.status}${why}, residual ${e.residual_T !== null ? (e.residual_T * 1e6).toFixed(2) : "—"} µT, quality ${e.quality !== null ? e.quality.toFixed(2) : "—"}`
     : "—";
   $("trail-count").textContent = `${view.trail.length} points`;
   $("trail-length").textContent = `${mm(view.trailLength(), 0)} mm`;
