@@ -50,6 +50,17 @@ def _askew_station(directory: Path, **sections: dict[str, Any]) -> StationConfig
     return cfg
 
 
+def _array_model(station: Station) -> ArrayModel:
+    """The array model a background capture would give (the capture needs frames)."""
+    positions = np.asarray(station.devices.magnetometers.sensor_positions_m, float)
+    return ArrayModel(
+        sensor_positions_m=positions,
+        background_T=np.zeros_like(positions),
+        noise_T=0.5e-6,
+        capsule_moment_Am2=station.capsule_moment_Am2,
+    )
+
+
 def _geometry_error(station: Station) -> tuple[float, float, float]:
     """How far the station's belief is from the world's truth, over a spread of flange poses:
     the largest magnet-centre error (m), spin-axis error (rad), and relative moment error."""
@@ -109,6 +120,10 @@ async def test_a_registration_replaces_a_tape_measured_geometry_and_is_kept(
         after = _geometry_error(station)
         assert after[0] < 0.6e-3 and after[1] < math.radians(0.15) and after[2] < 0.005
         assert isinstance(station.mapping.kinematics, RegisteredKinematics)
+        # The safety supervisor's force bound takes the larger of the two |m|.
+        fitted_moment = station.mapping.kinematics.registration.moment_Am2
+        configured = station.configured_geometry.moment_Am2
+        assert station.supervisor.limits.actuator_moment_Am2 == max(fitted_moment, configured)
         # The capsule is back, the arm where it started, the workflow free again.
         assert not sim.world.capsule_removed and station.workflow.busy is None
         assert station.stopped and station.arm_goal is None
@@ -153,6 +168,13 @@ async def test_a_registration_needs_a_background_and_the_operators_confirmation(
         assert too_low.status_code == 409 and "below the patient-plane limit" in too_low.text
         assert station.registration.state == "none" and station.workflow.busy is None
         assert station.arm_goal is None and station.stopped
+        # A registration that measures a stronger magnet raises the force bound with it.
+        configured = station.configured_geometry
+        stronger = dataclasses.replace(configured, moment_Am2=1.1 * configured.moment_Am2)
+        station.use_registration(stronger, None, save=False)
+        assert station.supervisor.limits.actuator_moment_Am2 == 1.1 * configured.moment_Am2
+        assert station.storage is not None
+        assert station.storage.latest_calibration("registration") is None  # not saved
 
 
 async def _register_in_background(client: httpx.AsyncClient, heights_m: list[float]) -> None:
@@ -208,6 +230,47 @@ async def test_an_arm_that_does_not_arrive_is_a_fault(
         assert latch is not None and latch.kind == "fault"
         assert "registration: pose 1: the actuator did not arrive" in latch.reason
         assert station.arm_goal is None and station.workflow.busy is None
+
+
+@pytest.mark.asyncio
+async def test_no_frames_from_the_array_is_a_fault(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    async def silent(self: Station, count: int) -> list[Any]:
+        raise TimeoutError
+
+    monkeypatch.setattr(Station, "capture_frames", silent)
+    async with running(_askew_station(tmp_path)) as (client, station):
+        assert (await client.post("/api/lease", headers=OPERATOR)).status_code == 200
+        station.workflow.calibrated = True  # the background capture reads frames too
+        station._model = station._model or _array_model(station)
+        reply = await act(
+            client, "register", {"patient_and_capsule_away": True, "heights_m": [0.22]}
+        )
+        assert reply.status_code == 200, reply.text
+        await until(lambda: station.registration.state != "running", 30.0, "the end")
+        assert station.registration.state == "failed"
+        await until(lambda: station.workflow.latch is not None, 5.0, "the fault")
+        latch = station.workflow.latch
+        assert latch is not None and "pose 1: no frames from the array" in latch.reason
+
+
+@pytest.mark.asyncio
+async def test_a_registration_that_could_not_return_where_it_started_does_not_start(
+    tmp_path: Path,
+) -> None:
+    """The actuator rests 15 cm above the capsule (z = 0.24 m); with the patient plane at
+    0.23 m that is below the floor, though the poses at 0.30 m are allowed."""
+    cfg = config(tmp_path, safety={"patient_plane_z_m": 0.23})
+    async with running(cfg) as (client, station):
+        assert (await client.post("/api/lease", headers=OPERATOR)).status_code == 200
+        assert (await act(client, "calibrate")).status_code == 200
+        reply = await act(
+            client, "register", {"patient_and_capsule_away": True, "heights_m": [0.30]}
+        )
+        assert reply.status_code == 409 and "the pose to return to" in reply.text, reply.text
+        assert station.registration.state == "none" and station.workflow.busy is None
+        assert station.arm_goal is None and station.stopped
 
 
 @pytest.mark.asyncio

@@ -523,3 +523,37 @@ async def test_the_same_estop_twice_stops_twice_and_is_announced_once(tmp_path: 
         reply = await client.post("/api/estop", headers=OBSERVER)  # someone else's: its own
         assert reply.status_code == 200, reply.text
         assert announced.count("estop: e-stop by observer") == 1, announced
+
+
+@pytest.mark.asyncio
+async def test_a_streamed_setpoint_below_the_patient_plane_is_refused(tmp_path: Path) -> None:
+    """Every commanded target is checked, and so is every setpoint streamed on the way to one:
+    a goal that got past the first check (here put straight in) does not reach the arm."""
+    async with running(config(tmp_path)) as (client, station):
+        await start_inserting(client, station)
+        assert (await act(client, "pause")).status_code == 200
+        await until(lambda: station.arm_goal is None, 5.0, "the pause")
+        floor = (
+            station.limits.patient_plane_z_m
+            + station.config.safety.actuator_radius_m
+            + station.config.safety.min_patient_clearance_m
+        )
+        assert station.arm_state is not None
+        below = station.mapping.pose(
+            station.arm_state.tcp_position_base_m, station.arm_state.tcp_rotation_base, 0.0
+        ).center_m - np.array([0.0, 0.0, 0.2])
+        assert below[2] < floor
+        reference = station.arm_state.tcp_rotation_base
+        station.arm_goal = station.mapping.arm_target(below, np.array([1.0, 0.0, 0.0]), reference)
+        station.stopped = False
+        await until(lambda: station.workflow.latch is not None, 5.0, "the refusal")
+        latch = station.workflow.latch
+        assert latch is not None and latch.kind == "fault"
+        assert "streamed setpoint refused" in latch.reason and "patient-plane" in latch.reason
+        # It stopped above the floor.
+        state = station.arm_state
+        assert state is not None and station.motor_state is not None
+        centre = station.mapping.pose(
+            state.tcp_position_base_m, state.tcp_rotation_base, station.motor_state.angle_rad
+        ).center_m
+        assert centre[2] > floor - 0.003

@@ -521,9 +521,10 @@ class Estimate:
     iterations : int
         LM iterations spent on this frame (all attempts).
     failure : str or None
-        Why this frame's fit from the track was refused, or why there is no estimate
-        (``Tracker.last_failure``: e.g. "actuator correction beyond its prior", a residual or
-        a jump too large); None when the track's fit passed.
+        Why this frame's fit from the track was refused (a REINITIALISED estimate carries the
+        reason its search was needed), or why there is no estimate (``Tracker.last_failure``:
+        e.g. "actuator correction beyond its prior", a residual or a jump too large); None
+        when the track's fit passed.
     """
 
     t_s: float

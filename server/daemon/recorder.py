@@ -132,6 +132,8 @@ TOPICS: dict[str, tuple[str, dict[str, Any]]] = {
             residual_T="T",
             quality="0..1",
             status="tracking|initialised|reinitialised|degraded|lost|no_data",
+            sensors_used="int",
+            failure="why the fit from the track was refused, or null",
         ),
     ),
     "/actuator/pose": ("foxglove.PoseInFrame", POSE_IN_FRAME),

@@ -83,7 +83,7 @@ MAX_CONDITION = 1e4
 MAX_SHIFT_M = 0.05
 MAX_TURN_RAD = math.radians(10.0)
 MAX_MOMENT_CHANGE = 0.20
-"""How far a fit may move the geometry from the one it started from (base translation and
+"""How far a fit may move the geometry from the configured one (base translation and
 magnet offset, base rotation and tilt, |m|): an installer's tape measure and eye, and a magnet's
 data sheet, are good to well within these; a fit beyond them has found something else (steel
 bending the field, a local minimum) [A]."""
@@ -177,9 +177,10 @@ def rejection_reason(
     result: RegistrationResult, model: ArrayModel, start: ActuatorRegistration
 ) -> str | None:
     """Why a fit is not fit to be used, or None: the limits above (its change from ``start``,
-    the geometry it started from, included), and standard errors of the base translation and
-    rotation within the localizer's prior on the actuator pose
-    (``model.actuator_position_sigma_m``, ``actuator_rotation_sigma_rad``).
+    the configured geometry, included: measured from the configuration, not from an earlier
+    registration, so that registrations cannot walk away from it one after the other), and
+    standard errors of the base translation and rotation within the localizer's prior on the
+    actuator pose (``model.actuator_position_sigma_m``, ``actuator_rotation_sigma_rad``).
 
     The standard errors bound the fit's noise, not its systematic error (the sensors' own
     calibration residual): in simulation the registered magnet centre is 0.2–0.5 mm from the
@@ -222,7 +223,7 @@ def rejection_reason(
     if shift > MAX_SHIFT_M or turn > MAX_TURN_RAD or change > MAX_MOMENT_CHANGE:
         return (
             f"the fit moves the geometry {shift * 1e3:.1f} mm, {math.degrees(turn):.2f}° and "
-            f"|m| by {change * 100:.1f} % from the one it started from (limits "
+            f"|m| by {change * 100:.1f} % from the configured one (limits "
             f"{MAX_SHIFT_M * 1e3:.0f} mm, {math.degrees(MAX_TURN_RAD):.0f}°, "
             f"{MAX_MOMENT_CHANGE * 100:.0f} %): check the [geometry] keys and the area around the "
             "array"

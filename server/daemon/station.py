@@ -57,6 +57,7 @@ from server.daemon.kinematics import (
     MotorTarget,
     RegisteredKinematics,
     nominal_kinematics,
+    registration_of,
 )
 from server.daemon.loops import LoopStats, Mailbox, PeriodicLoop
 from server.daemon.recorder import Recorder, log_message, pose_in_frame
@@ -173,6 +174,10 @@ class Station:
             actuator_moment_Am2=actuator_moment, capsule_moment_Am2=capsule_moment
         )
         self.mapping = ActuatorMapping(kinematics, math.radians(motor_params.max_speed_dps))
+        self.configured_geometry = registration_of(kinematics)
+        """The geometry of the configuration (the [geometry] keys, or the simulated station's
+        nominal one): what a registration may not move far from."""
+        self._identity = self._setup_identity()
         self.auth = TokenAuth.from_config(config.auth, config.simulated)
         self.lease = ControlLease(config.auth.lease_s, self.real_clock)
         self.hub = TelemetryHub(config.server.client_queue)
@@ -794,6 +799,13 @@ class Station:
         center = self.shaper.step(goal.center_m, dt)
         axis = self.axis_shaper.step(goal.spin_axis, dt)
         flange = self.mapping.arm_target(center, axis, state.tcp_rotation_base)
+        # Every target was checked when it was commanded; the setpoints on the way are
+        # checked again (the patient plane and the arm's envelope), as streamed: the reach
+        # shell is not convex, and nothing reaches the arm that was not checked.
+        reason = self.supervisor.check_target(flange.center_m, flange.position_base_m, None)
+        if reason is not None:
+            await self.safe_stop("fault", f"streamed setpoint refused: {reason}")
+            return
         await arm.servo_l(flange.position_base_m, flange.rotation_base)
 
     async def _motor_step(self, t_s: float) -> None:
@@ -1111,6 +1123,9 @@ class Station:
             If a pose is not allowed or too few are reachable (nothing has moved).
         """
         poses = plan(self, heights_m)
+        present = self._return_pose_reason()
+        if present is not None:
+            raise ValueError(f"the pose to return to is not allowed: {present}")
         self.registration = RegistrationProgress(state="running", poses=len(poses))
         self.workflow.busy = "register"
         self.estimate = None
@@ -1127,55 +1142,71 @@ class Station:
         )
         return {"poses": len(poses), "frames_per_pose": frames_per_pose}
 
+    def _return_pose_reason(self) -> str | None:
+        """Why the actuator's present pose (where a registration returns to) is not allowed."""
+        if self.arm_state is None or self.motor_state is None:
+            return None
+        pose = self.mapping.pose(
+            self.arm_state.tcp_position_base_m,
+            self.arm_state.tcp_rotation_base,
+            self.motor_state.angle_rad,
+        )
+        target = self.mapping.arm_target(
+            pose.center_m, pose.spin_axis, self.arm_state.tcp_rotation_base
+        )
+        return self.supervisor.check_target(target.center_m, target.position_base_m, None)
+
     async def _register(self, run: Registration) -> None:
         progress = self.registration
         sim = self.devices.sim
         fault: str | None = None
         try:
-            result = await run.run()
-        except RegistrationAbortedError as why:
-            progress.state, progress.message = "aborted", f"aborted: {why}"
-        except asyncio.CancelledError:
-            progress.state, progress.message = "aborted", "aborted: the daemon stopped"
-            raise
-        except RegistrationMotionError as error:
-            progress.state, progress.message = "failed", f"failed: {error}"
-            fault = f"registration: {error}"
-        except Exception as error:  # the fit itself (the devices did what was asked)
-            log.exception("registration failed")
-            progress.state, progress.message = "failed", f"failed: {error}"
-        else:
-            progress.figures = result.as_dict()
-            assert self._model is not None  # the fit needed it
-            reason = rejection_reason(result, self._model, run.start)
-            if reason is not None:
-                progress.state, progress.message = "rejected", f"not applied: {reason}"
+            try:
+                result = await run.run()
+                progress.figures = result.as_dict()
+                assert self._model is not None  # the fit needed it
+                reason = rejection_reason(result, self._model, self.configured_geometry)
+                if reason is not None:
+                    progress.state, progress.message = "rejected", f"not applied: {reason}"
+                else:
+                    self.use_registration(result.registration, progress.figures, save=True)
+                    progress.state, progress.message = (
+                        "applied",
+                        "applied: " + (result.summary().splitlines()[0]),
+                    )
+            except RegistrationAbortedError as why:
+                progress.state, progress.message = "aborted", f"aborted: {why}"
+            except asyncio.CancelledError:
+                progress.state, progress.message = "aborted", "aborted: the daemon stopped"
+                raise
+            except RegistrationMotionError as error:
+                progress.state, progress.message = "failed", f"failed: {error}"
+                fault = f"registration: {error}"
+            except Exception as error:  # the fit, or storing its result
+                log.exception("registration failed")
+                progress.state, progress.message = "failed", f"failed: {error}"
+            finally:
+                # What must hold whatever fails below: the capsule back in the simulated
+                # world, no motion commanded.
+                progress.phase = ""
+                if sim is not None:
+                    sim.world.capsule_removed = False
+                self.halt_commands()
+            if self.shutting_down:
+                return
+            if fault is not None:
+                # A device that did not follow (an obstruction?): stopped, latched, said.
+                await self.safe_stop("fault", fault)
             else:
-                self.use_registration(result.registration, progress.figures, save=True)
-                progress.state, progress.message = (
-                    "applied",
-                    "applied: " + (result.summary().splitlines()[0]),
-                )
+                await self.stop_devices()
+            if progress.state != "applied":
+                # The capsule is back, wherever it was put: a fresh track.
+                self._rebuild_tracker()
+            level = 2 if progress.state == "applied" else 3
+            self.event("registration", progress.message, level=level)
         finally:
-            # First what must hold whatever else fails below: the workflow free, the capsule
-            # back in the simulated world, no motion commanded.
-            progress.phase = ""
+            # Only now may another action start (its motion must not meet this one's stop).
             self.workflow.busy = None
-            if sim is not None:
-                sim.world.capsule_removed = False
-            self.halt_commands()
-        if self.shutting_down:
-            return
-        if fault is not None:
-            # A device that did not follow (an obstruction?): stopped, latched, said.
-            await self.safe_stop("fault", fault)
-        else:
-            await self.stop_devices()
-        if progress.state != "applied":
-            # The capsule is back, wherever it was put: a fresh track.
-            self._rebuild_tracker()
-        level = 2 if progress.state == "applied" else 3
-        self.event("registration", progress.message, level=level)
 
     def _rebuild_tracker(self) -> None:
         if self._model is None or not self.compute.alive:
@@ -1192,22 +1223,23 @@ class Station:
         figures: dict[str, Any] | None,
         save: bool,
     ) -> None:
-        """Put a registration in force: the actuator mapping (both ways), and a new tracker,
-        whose carried actuator prior belonged to the old geometry. The force limit takes the
-        larger of the configured and the measured |m|."""
-        self.mapping.use(RegisteredKinematics(registration))
-        moment = max(self.limits.actuator_moment_Am2, registration.moment_Am2)
-        self.limits = dataclasses.replace(self.limits, actuator_moment_Am2=moment)
-        self.supervisor.limits = self.limits
+        """Store a registration (``save``), then put it in force: the actuator mapping (both
+        ways), the force limit (the larger of the configured and the measured |m|), and a new
+        tracker, whose carried actuator prior belonged to the old geometry. The Navigator
+        keeps the configured |m| for its force model."""
         if save and self.storage is not None:
             self.storage.save_calibration(
                 "registration",
                 {
-                    "station": self._setup_identity(),
+                    "station": self._identity,
                     "registration": registration.as_dict(),
                     "figures": figures,
                 },
             )
+        self.mapping.use(RegisteredKinematics(registration))
+        moment = max(self.limits.actuator_moment_Am2, registration.moment_Am2)
+        self.limits = dataclasses.replace(self.limits, actuator_moment_Am2=moment)
+        self.supervisor.limits = self.limits
         self._rebuild_tracker()
 
     def _setup_identity(self) -> dict[str, Any]:
@@ -1240,7 +1272,7 @@ class Station:
         stored = self.storage.latest_calibration("registration")
         if stored is None:
             return
-        if stored.get("station") != self._setup_identity():
+        if stored.get("station") != self._identity:
             self.event(
                 "registration",
                 "the stored registration is of another set-up ([geometry] keys or simulated "
