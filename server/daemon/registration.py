@@ -173,6 +173,26 @@ def plan(station: Station, heights_m: tuple[float, ...]) -> list[PlannedPose]:
     return planned
 
 
+def return_pose(station: Station) -> PlannedPose | None:
+    """Where the procedure brings the actuator back to: where it is now (None before the
+    devices have reported).
+
+    Raises
+    ------
+    RegistrationAbortedError
+        If the safety supervisor does not allow that pose (the arm was moved by hand?).
+    """
+    pose = station.actuator_pose_now()
+    arm, motor = station.arm_state, station.motor_state
+    if pose is None or arm is None or motor is None:
+        return None
+    target = station.mapping.arm_target(pose.center_m, pose.spin_axis, arm.tcp_rotation_base)
+    reason = station.supervisor.check_target(target.center_m, target.position_base_m, None)
+    if reason is not None:
+        raise RegistrationAbortedError(f"the pose to return to is not allowed: {reason}")
+    return PlannedPose(pose.center_m, pose.spin_axis, motor.angle_rad, target)
+
+
 def rejection_reason(
     result: RegistrationResult, model: ArrayModel, start: ActuatorRegistration
 ) -> str | None:
@@ -260,15 +280,7 @@ class Registration:
             When a device does not arrive, does not hold still, or no frames come.
         """
         station = self.station
-        start = self._present_pose()
-        back: PlannedPose | None = None
-        if start is not None:
-            center, axis, angle = start
-            target = station.mapping.arm_target(center, axis, self._rotation_now())
-            reason = station.supervisor.check_target(target.center_m, target.position_base_m, None)
-            if reason is not None:
-                raise RegistrationAbortedError(f"the pose to return to is not allowed: {reason}")
-            back = PlannedPose(center, axis, angle, target)
+        back = return_pose(station)  # checked again: the arm may have been moved meanwhile
         measured = []
         for i, pose in enumerate(self.poses):
             self.progress.pose = i + 1
@@ -293,19 +305,6 @@ class Registration:
             raise RegistrationAbortedError("the daemon is shutting down")
         if station.command_epoch != self._epoch:
             raise RegistrationAbortedError("motion was stopped")
-
-    def _present_pose(self) -> tuple[FloatArray, FloatArray, float] | None:
-        arm, motor = self.station.arm_state, self.station.motor_state
-        if arm is None or motor is None:
-            return None
-        pose = self.station.mapping.pose(
-            arm.tcp_position_base_m, arm.tcp_rotation_base, motor.angle_rad
-        )
-        return pose.center_m, pose.spin_axis, motor.angle_rad
-
-    def _rotation_now(self) -> FloatArray | None:
-        arm = self.station.arm_state
-        return None if arm is None else arm.tcp_rotation_base
 
     async def _go(self, pose: PlannedPose) -> None:
         """Stream to ``pose`` and wait until the arm and the motor report it, then settle."""
@@ -332,14 +331,14 @@ class Registration:
         self._check()
 
     def _arrived(self, pose: PlannedPose, angle: float) -> bool:
-        present = self._present_pose()
-        if present is None:
+        present = self.station.actuator_pose_now()
+        motor = self.station.motor_state
+        if present is None or motor is None:
             return False
-        center, axis, motor = present
         return (
-            float(np.linalg.norm(center - pose.center_m)) <= ARRIVAL_DISTANCE_M
-            and _angle_between(axis, pose.spin_axis) <= ARRIVAL_ANGLE_RAD
-            and abs(motor - angle) <= ARRIVAL_ANGLE_RAD
+            float(np.linalg.norm(present.center_m - pose.center_m)) <= ARRIVAL_DISTANCE_M
+            and _angle_between(present.spin_axis, pose.spin_axis) <= ARRIVAL_ANGLE_RAD
+            and abs(motor.angle_rad - angle) <= ARRIVAL_ANGLE_RAD
         )
 
     async def _measure(self, pose: PlannedPose) -> MeasuredPose:

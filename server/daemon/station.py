@@ -68,6 +68,7 @@ from server.daemon.registration import (
     RegistrationProgress,
     plan,
     rejection_reason,
+    return_pose,
 )
 from server.daemon.safety import (
     AxisShaper,
@@ -80,6 +81,7 @@ from server.daemon.storage import Storage
 from server.daemon.telemetry import Outgoing, TelemetryHub
 from server.daemon.workflow import IllegalActionError, Latch, Workflow
 from server.devices import StationDevices, build_devices
+from simulators.actuator import MagnetPose
 from simulators.environments import scenario_source
 from simulators.parameters import ArmParams, MotorParams
 
@@ -636,13 +638,8 @@ class Station:
         estimate = self._usable_estimate()
         if self.hold_reason is not None and self.hold_reason.startswith("watchdog"):
             estimate = None
-        center = None
-        if self.arm_state is not None and self.motor_state is not None:
-            center = self.mapping.pose(
-                self.arm_state.tcp_position_base_m,
-                self.arm_state.tcp_rotation_base,
-                self.motor_state.angle_rad,
-            ).center_m
+        present = self.actuator_pose_now()
+        center = None if present is None else present.center_m
         now = self.clock.now()
         async with self.nav_lock:
             if self.workflow.latch is not None or self.workflow.navigator is not nav:
@@ -1123,9 +1120,10 @@ class Station:
             If a pose is not allowed or too few are reachable (nothing has moved).
         """
         poses = plan(self, heights_m)
-        present = self._return_pose_reason()
-        if present is not None:
-            raise ValueError(f"the pose to return to is not allowed: {present}")
+        try:
+            return_pose(self)
+        except RegistrationAbortedError as refused:
+            raise ValueError(str(refused)) from None
         self.registration = RegistrationProgress(state="running", poses=len(poses))
         self.workflow.busy = "register"
         self.estimate = None
@@ -1142,24 +1140,23 @@ class Station:
         )
         return {"poses": len(poses), "frames_per_pose": frames_per_pose}
 
-    def _return_pose_reason(self) -> str | None:
-        """Why the actuator's present pose (where a registration returns to) is not allowed."""
+    def actuator_pose_now(self) -> MagnetPose | None:
+        """The actuator's dipole from the newest arm and motor states (None before both)."""
         if self.arm_state is None or self.motor_state is None:
             return None
-        pose = self.mapping.pose(
+        return self.mapping.pose(
             self.arm_state.tcp_position_base_m,
             self.arm_state.tcp_rotation_base,
             self.motor_state.angle_rad,
         )
-        target = self.mapping.arm_target(
-            pose.center_m, pose.spin_axis, self.arm_state.tcp_rotation_base
-        )
-        return self.supervisor.check_target(target.center_m, target.position_base_m, None)
 
     async def _register(self, run: Registration) -> None:
         progress = self.registration
         sim = self.devices.sim
         fault: str | None = None
+        # The outcome is shown (progress.state) only once everything below is done, together
+        # with the workflow freed: "applied" or "aborted" means the procedure has ended.
+        state, message = "failed", "failed: ended unexpectedly"
         try:
             try:
                 result = await run.run()
@@ -1167,28 +1164,25 @@ class Station:
                 assert self._model is not None  # the fit needed it
                 reason = rejection_reason(result, self._model, self.configured_geometry)
                 if reason is not None:
-                    progress.state, progress.message = "rejected", f"not applied: {reason}"
+                    state, message = "rejected", f"not applied: {reason}"
                 else:
                     self.use_registration(result.registration, progress.figures, save=True)
-                    progress.state, progress.message = (
-                        "applied",
-                        "applied: " + (result.summary().splitlines()[0]),
-                    )
+                    state = "applied"
+                    message = "applied: " + result.summary().splitlines()[0]
             except RegistrationAbortedError as why:
-                progress.state, progress.message = "aborted", f"aborted: {why}"
+                state, message = "aborted", f"aborted: {why}"
             except asyncio.CancelledError:
-                progress.state, progress.message = "aborted", "aborted: the daemon stopped"
+                state, message = "aborted", "aborted: the daemon stopped"
                 raise
             except RegistrationMotionError as error:
-                progress.state, progress.message = "failed", f"failed: {error}"
+                state, message = "failed", f"failed: {error}"
                 fault = f"registration: {error}"
             except Exception as error:  # the fit, or storing its result
                 log.exception("registration failed")
-                progress.state, progress.message = "failed", f"failed: {error}"
+                state, message = "failed", f"failed: {error}"
             finally:
                 # What must hold whatever fails below: the capsule back in the simulated
                 # world, no motion commanded.
-                progress.phase = ""
                 if sim is not None:
                     sim.world.capsule_removed = False
                 self.halt_commands()
@@ -1199,13 +1193,13 @@ class Station:
                 await self.safe_stop("fault", fault)
             else:
                 await self.stop_devices()
-            if progress.state != "applied":
+            if state != "applied":
                 # The capsule is back, wherever it was put: a fresh track.
                 self._rebuild_tracker()
-            level = 2 if progress.state == "applied" else 3
-            self.event("registration", progress.message, level=level)
+            self.event("registration", message, level=2 if state == "applied" else 3)
         finally:
             # Only now may another action start (its motion must not meet this one's stop).
+            progress.state, progress.message, progress.phase = state, message, ""
             self.workflow.busy = None
 
     def _rebuild_tracker(self) -> None:
@@ -1453,13 +1447,9 @@ class Station:
         return out
 
     def actuator_view(self) -> dict[str, Any] | None:
-        if self.arm_state is None or self.motor_state is None:
+        pose = self.actuator_pose_now()
+        if pose is None or self.motor_state is None:
             return None
-        pose = self.mapping.pose(
-            self.arm_state.tcp_position_base_m,
-            self.arm_state.tcp_rotation_base,
-            self.motor_state.angle_rad,
-        )
         moment = pose.moment_Am2 / max(float(np.linalg.norm(pose.moment_Am2)), 1e-12)
         return {
             "position_m": _listed(pose.center_m),
