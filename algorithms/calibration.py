@@ -319,6 +319,7 @@ def capture_background(
     frames_T: ArrayLike,
     usable: ArrayLike,
     *,
+    known_T: ArrayLike | None = None,
     min_frames_stuck: int = 10,
     noisy_ratio: float = 5.0,
     min_usable_fraction: float = 0.5,
@@ -342,9 +343,14 @@ def capture_background(
     Parameters
     ----------
     frames_T : array_like, shape (F, S, 3)
-        Raw readings, T, with no magnets near the array.
+        Raw readings, T, with no magnets near the array (or only ``known_T``'s).
     usable : array_like of bool, shape (F, S)
         Per-frame usability (``MagFrame.usable``).
+    known_T : array_like, shape (F, S, 3), optional
+        A modelled field in the frames, subtracted before the statistics: the arm-held
+        magnet at its reported pose, parked as far as the arm reaches (its field there is
+        tens of µT, and its model's error a fraction of a percent of that). The stuck test
+        looks at the raw readings.
     min_frames_stuck : int
         Frames needed before a zero-variance sensor is called stuck.
     noisy_ratio : float
@@ -368,6 +374,14 @@ def capture_background(
     if n_frames < 2:
         raise ValueError(f"frames_T: expected at least 2 frames, got {n_frames}")
     use = _mask(usable, (n_frames, n_sensors), "usable")
+    raw = frames
+    if known_T is not None:
+        known = np.asarray(known_T, dtype=float)
+        if known.shape != frames.shape:
+            raise ValueError(f"known_T: expected shape {frames.shape}, got {known.shape}")
+        if not np.isfinite(known).all():
+            raise ValueError("known_T: expected finite values")
+        frames = frames - known
     if min_frames_stuck < 2:
         raise ValueError(f"min_frames_stuck: expected at least 2, got {min_frames_stuck!r}")
     if not (math.isfinite(noisy_ratio) and noisy_ratio > 1.0):
@@ -384,8 +398,8 @@ def capture_background(
     dev = np.where(use[..., None], frames - mean, 0.0)
     var = (dev * dev).sum(axis=0) / np.maximum(count - 1, 1)[:, None]
     std = np.sqrt(var)
-    hi = np.where(use[..., None], frames, -np.inf).max(axis=0)
-    lo = np.where(use[..., None], frames, np.inf).min(axis=0)
+    hi = np.where(use[..., None], raw, -np.inf).max(axis=0)
+    lo = np.where(use[..., None], raw, np.inf).min(axis=0)
 
     dead = count < max(2, math.ceil(min_usable_fraction * n_frames))
     stuck = ~dead & (count >= min_frames_stuck) & (hi == lo).all(axis=1)

@@ -18,6 +18,7 @@ from scipy.spatial.transform import Rotation
 
 from algorithms import calibration as cal
 from algorithms.constants import MU0
+from algorithms.magnetics import dipole_field
 
 SEED = 20260605
 SIGMA_T = 0.5e-6
@@ -125,6 +126,30 @@ def test_background_capture_recovers_the_background_and_finds_bad_sensors() -> N
         result.noise_std_T[healthy] / math.sqrt(frames)
     )
     assert "dead: 23; stuck: 7; noisy: 50" in result.summary()
+
+
+def test_background_capture_subtracts_the_parked_magnets_modelled_field() -> None:
+    """The arm-held magnet cannot leave the array's neighbourhood: parked 0.85 m away its
+    field (magpylib's sphere) is tens of µT. Subtracting our dipole model of it at the
+    reported pose (0.5 % off in |m|, as the moment prior allows) leaves the background to
+    within that fraction of the field; not subtracting it leaves the whole field."""
+    rng = np.random.default_rng(SEED + 5)
+    frames = 30
+    background = rng.uniform(-50e-6, 50e-6, (80, 3))
+    centre, moment = np.array([0.0, 0.48, 0.70]), np.array([0.0, 67.7, 0.0])
+    sphere = _sphere_fields(centre[None], moment[None])[0]
+    assert 10e-6 < np.abs(sphere).max() < 100e-6
+    readings = background + sphere + SIGMA_T * rng.standard_normal((frames, 80, 3))
+    usable = np.ones((frames, 80), dtype=bool)
+    modelled = dipole_field(SENSORS - centre, 1.005 * moment)
+    known = np.broadcast_to(modelled, readings.shape)
+    result = cal.capture_background(readings, usable, known_T=known)
+    err = np.abs(result.background_T - background)
+    assert err.max() < 0.006 * np.abs(sphere).max() + 5.0 * SIGMA_T / math.sqrt(frames)
+    plain = cal.capture_background(readings, usable)
+    assert np.abs(plain.background_T - background).max() > 0.9 * np.abs(sphere).max()
+    with pytest.raises(ValueError, match="known_T: expected shape"):
+        cal.capture_background(readings, usable, known_T=modelled)
 
 
 def test_background_capture_rejects_bad_input() -> None:

@@ -252,7 +252,7 @@ async def test_a_failing_operation_answers_and_leaves_the_websocket_open(
     ):
         assert (await http.post("/api/lease")).status_code == 200
 
-        async def device_fails(frames: int = 0) -> None:
+        async def device_fails(frames: int = 0, actuator: str = "parked") -> None:
             raise DriverError("the array did not answer", device="magnetometers")
 
         monkeypatch.setattr(station, "calibrate", device_fails)
@@ -261,7 +261,7 @@ async def test_a_failing_operation_answers_and_leaves_the_websocket_open(
         assert "calibrate: " in reply.json()["detail"]
         assert "did not answer" in reply.json()["detail"]
 
-        async def capture_times_out(frames: int = 0) -> None:
+        async def capture_times_out(frames: int = 0, actuator: str = "parked") -> None:
             raise TimeoutError  # the hardware capture's deadline
 
         monkeypatch.setattr(station, "calibrate", capture_times_out)
@@ -374,7 +374,7 @@ async def test_an_estop_on_the_websocket_does_not_wait_behind_a_slow_command(
         assert (await _result_of(ws))["ok"]
         release = asyncio.Event()
 
-        async def slow_calibration(frames: int = 0) -> dict[str, Any]:
+        async def slow_calibration(frames: int = 0, actuator: str = "parked") -> dict[str, Any]:
             await release.wait()  # the frames of a hardware capture take their time
             return {}
 

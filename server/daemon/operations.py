@@ -42,6 +42,9 @@ class NoParams(Params):
 
 class CalibrateParams(Params):
     frames: int = Field(default=50, ge=10, le=1000)
+    actuator: Literal["parked", "removed"] = "parked"
+    """Where the arm-held magnet is (hardware): parked (its modelled field is subtracted) or
+    taken off the arm."""
 
 
 class RegisterParams(Params):
@@ -170,7 +173,9 @@ async def _calibrate(station: Station, who: Principal, p: CalibrateParams) -> di
     station.workflow.require("calibrate")
     station.workflow.busy = "calibrate"
     try:
-        result = await station.calibrate(p.frames)
+        result = await station.calibrate(p.frames, p.actuator)
+    except ValueError as error:
+        raise RefusedError(409, str(error)) from error
     finally:
         station.workflow.busy = None
     station.event("calibrated", f"background from {p.frames} frames")

@@ -40,6 +40,7 @@ from numpy.typing import NDArray
 from algorithms.calibration import ActuatorRegistration, BackgroundResult, capture_background
 from algorithms.localization import ArrayModel, Estimate
 from algorithms.localization.report_history import ActuatorReportHistory
+from algorithms.magnetics import dipole_field
 from algorithms.navigator import NavigatorConfig, NavigatorStep
 from algorithms.teleop import JogCommand
 from drivers.clock import Clock, RealClock, perf_seconds
@@ -89,6 +90,11 @@ log = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
 BACKGROUND_FRAMES = 50
+MAX_PARKED_FIELD_T = 50e-6
+"""The arm-held magnet's modelled field at the array, at most, for a background capture with
+it parked: its model is trusted to 0.5 % of |m| (and, registered, to 0.2 mm and 0.1°), so the
+background then carries at most ~0.3 µT of it, under the sensors' 0.5 µT noise [A]. Parked at
+the UR5's reach, 0.85 m, the field is ~22 µT; at 0.5 m, 108 µT."""
 """Frames of a background capture (0.5 s at 100 Hz: the mean to σ/7)."""
 _FRAME_RATE_HZ = 100.0
 """The magnetometer array's sweep rate."""
@@ -1050,15 +1056,32 @@ class Station:
         self.event("acknowledged", "fault cleared; the station holds until commanded")
 
     # ------------------------------------------------------------------ calibration
-    async def calibrate(self, frames: int = BACKGROUND_FRAMES) -> dict[str, Any]:
+    async def calibrate(
+        self,
+        frames: int = BACKGROUND_FRAMES,
+        actuator: str = "parked",
+        live: bool | None = None,
+    ) -> dict[str, Any]:
         """Capture the background and build the localizer.
 
-        On the simulated station the array is read with both magnets absent, as the operator
-        does on the real one before the capsule is placed and with the actuator parked away;
-        on the hardware the live frames are used, so the magnets must be away.
+        On the hardware (or with ``live``) the live frames are used, with the capsule away.
+        The arm-held magnet cannot leave the array's neighbourhood: ``actuator="parked"``
+        subtracts its modelled field at its reported pose per sensor instant, and refuses if
+        that field exceeds :data:`MAX_PARKED_FIELD_T` (park the arm farther, or take the magnet
+        off and say ``"removed"``). The simulated station's own capture (not ``live``) is the
+        one with both magnets out of the world.
+
+        Raises
+        ------
+        ValueError
+            The magnet too near, or no actuator reports to subtract it with.
         """
         sim = self.devices.sim
-        if sim is not None:
+        if live is None:
+            live = sim is None
+        known: FloatArray | None = None
+        if not live:
+            assert sim is not None
             sensors = sim.world.sensors
             n = sensors.n_sensors
             swept = [
@@ -1067,9 +1090,11 @@ class Station:
             ]
         else:
             swept = await self.capture_frames(frames)
+            if actuator == "parked":
+                known = await self._parked_actuator_fields(swept)
         B = np.stack([f.B_T for f in swept])
         usable = np.stack([f.usable for f in swept])
-        result = capture_background(B, usable)
+        result = capture_background(B, usable, known_T=known)
         noise = result.residual_T if math.isfinite(result.residual_T) else self.noise_T
         self._use_background(result.background_T, noise)
         self.background = result
@@ -1088,7 +1113,31 @@ class Station:
             "sensors": int(result.healthy.size),
             "noise_T": noise,
             "dead": np.flatnonzero(result.dead).tolist(),
+            "actuator_field_T": 0.0 if known is None else _largest_field(known),
         }
+
+    async def _parked_actuator_fields(self, frames: list[MagFrame]) -> FloatArray:
+        """The parked magnet's modelled field at each sensor's sample instant, (F, S, 3), T."""
+        positions = np.asarray(self.devices.magnetometers.sensor_positions_m, float)
+        fields = []
+        for frame in frames:
+            if not await self._reports_through(float(frame.sample_t_s.max())):
+                raise ValueError(
+                    "calibrate: the arm's and the motor's reports do not reach the frames, so "
+                    "the parked magnet's field cannot be subtracted"
+                )
+            centers, moments = self.reports.at(frame.sample_t_s)
+            fields.append(dipole_field(positions - centers, moments))
+        known = np.stack(fields)
+        peak = _largest_field(known)
+        if peak > MAX_PARKED_FIELD_T:
+            raise ValueError(
+                f"calibrate: the actuator's magnet is too near the array: its field reaches "
+                f"{peak * 1e6:.0f} µT at the sensors (limit {MAX_PARKED_FIELD_T * 1e6:.0f} µT); "
+                "park the arm farther away, or take the magnet off and calibrate with "
+                'actuator "removed"'
+            )
+        return known
 
     async def capture_frames(self, count: int) -> list[MagFrame]:
         """The next ``count`` frames of the sensor loop (at most 10 s plus their own time)."""
@@ -1544,6 +1593,11 @@ def _listed(v: Any) -> list[float] | None:
     if not np.all(np.isfinite(a)):
         return None
     return [float(x) for x in a]
+
+
+def _largest_field(fields: FloatArray) -> float:
+    """The largest |B| among (..., 3) fields, T."""
+    return float(np.sqrt((fields * fields).sum(axis=-1)).max())
 
 
 def _estimate_dict(est: Estimate) -> dict[str, Any]:

@@ -589,7 +589,10 @@ const CONFIRM = {
 function describeResult(action, data) {
   if (action === "calibrate" && data && data.sensors !== undefined) {
     const dead = data.dead && data.dead.length ? `; dead: ${data.dead.join(", ")}` : "";
-    return `${data.healthy} of ${data.sensors} sensors healthy, noise ${(data.noise_T * 1e6).toFixed(2)} µT${dead}`;
+    const parked = data.actuator_field_T
+      ? `; the parked magnet's ${(data.actuator_field_T * 1e6).toFixed(0)} µT subtracted`
+      : "";
+    return `${data.healthy} of ${data.sensors} sensors healthy, noise ${(data.noise_T * 1e6).toFixed(2)} µT${dead}${parked}`;
   }
   if (action === "register" && data && data.poses !== undefined) {
     return `started, ${data.poses} poses (its end is announced here)`;
