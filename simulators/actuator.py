@@ -34,6 +34,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from algorithms.calibration import ActuatorRegistration
+
 # The arm's input parsers: same validation, plain floats for speed.
 from simulators.arm import _as_position, _as_rotation, rotvec_to_rotation
 from simulators.parameters import ArmParams, PhysicsParams, SensorParams
@@ -242,6 +244,19 @@ class ActuatorKinematics:
                     w20 * tz[0] + w21 * tz[1] + w22 * tz[2],
                 )
             ),
+        )
+
+    def nominal_registration(self) -> ActuatorRegistration:
+        """The nominal geometry in the terms of the registration model
+        (:class:`algorithms.calibration.ActuatorRegistration`): the yawed base, the magnet on
+        the flange z axis, no tilt, the encoder's zero on flange x, the nominal |m|."""
+        return ActuatorRegistration(
+            base_rotation=self.nominal_base_rotation,
+            base_translation_m=self.nominal_base_translation,
+            magnet_offset_m=np.array([0.0, 0.0, self.offset_m]),
+            shaft_tilt_rad=np.zeros(2),
+            motor_zero_rad=0.0,
+            moment_Am2=self.nominal_moment_Am2,
         )
 
     # --- inverse (nominal geometry) -----------------------------------------------------------

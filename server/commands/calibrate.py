@@ -140,20 +140,6 @@ def run_background(world: World, frames: int) -> BackgroundResult:
     return capture_background(readings, usable)
 
 
-def nominal_registration(world: World) -> ActuatorRegistration:
-    """The installer's geometry: the nominal base pose, magnet offset and moment."""
-    yaw = math.radians(world.arm_params.base_yaw_deg)
-    physics = world.scenario.physics
-    return ActuatorRegistration(
-        base_rotation=rotation_from_rotvec(np.array([0.0, 0.0, yaw])),
-        base_translation_m=np.array(world.arm_params.base_position_m, dtype=float),
-        magnet_offset_m=np.array([0.0, 0.0, physics.magnet_offset_mm * 1e-3]),
-        shaft_tilt_rad=np.zeros(2),
-        motor_zero_rad=0.0,
-        moment_Am2=physics.actuator_moment_Am2,
-    )
-
-
 def tape_measured(
     nominal: ActuatorRegistration, error_m: float, error_rad: float, rng: np.random.Generator
 ) -> ActuatorRegistration:
@@ -410,7 +396,7 @@ def run(args: argparse.Namespace) -> int:
             ]
         rng = np.random.default_rng(np.random.SeedSequence([args.seed, 0xCA1]))
         start = tape_measured(
-            nominal_registration(world),
+            world.kinematics.nominal_registration(),
             args.start_error_mm * 1e-3,
             math.radians(args.start_error_deg),
             rng,

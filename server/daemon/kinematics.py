@@ -232,14 +232,7 @@ def registration_of(geometry: ActuatorGeometry) -> ActuatorRegistration:
     if isinstance(geometry, RegisteredKinematics):
         return geometry.registration
     if isinstance(geometry, ActuatorKinematics):
-        return ActuatorRegistration(
-            base_rotation=geometry.nominal_base_rotation,
-            base_translation_m=geometry.nominal_base_translation,
-            magnet_offset_m=np.array([0.0, 0.0, geometry.offset_m]),
-            shaft_tilt_rad=np.zeros(2),
-            motor_zero_rad=0.0,
-            moment_Am2=geometry.nominal_moment_Am2,
-        )
+        return geometry.nominal_registration()
     raise TypeError(f"no registration for a {type(geometry).__name__}")
 
 
