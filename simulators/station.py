@@ -135,6 +135,12 @@ class SimStation:
             try:
                 await asyncio.wait_for(self._new_frame.wait(), timeout_s)
             except TimeoutError as error:
+                # After a pause of the host the timeout and the world's next sweeps come due
+                # in the same turn of the event loop, the timeout first: a sweep completed by
+                # now is no silence (a real array's would be in its buffer).
+                self.advance(self.clock.now())
+                if self.frames:
+                    break
                 raise DriverTimeoutError(
                     f"no frame within {timeout_s:.2f} s", device="magnetometers"
                 ) from error

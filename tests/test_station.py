@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import asyncio
 import math
+import time
 
 import pytest
 
@@ -106,3 +108,31 @@ def test_unknown_faults_are_refused() -> None:
     with pytest.raises(ValueError, match="sensor index"):
         station.inject("sensor_dead:80")
     assert station.faults == set() and station.dead_sensors == set()
+
+
+@pytest.mark.asyncio
+async def test_a_read_that_outlasts_its_timeout_in_a_host_pause_gets_the_frame_that_came() -> None:
+    # The host pauses (a hypervisor, or a blocked event loop) while a read waits: when it
+    # resumes, the read's timeout and the world's next sweep are due at once. The sweep is
+    # there, so the read is no sensor loss.
+    station = _station()
+    sensors = SimMagnetometerDevice(station, frame_timeout_s=0.05)
+    try:
+        await sensors.connect()
+        await sensors.enable()
+        first = await sensors.read_frame()
+        for _ in range(sensors.frames_queued()):
+            first = await sensors.read_frame()
+        read = asyncio.get_running_loop().create_task(sensors.read_frame())
+        await asyncio.sleep(0)  # the read is waiting on an empty queue
+        time.sleep(0.2)  # noqa: ASYNC251 - the pause: the event loop is away
+        frame = await read
+        assert frame.t_s > first.t_s
+        # A real silence is still a timeout.
+        station.inject("sensor_silence")
+        for _ in range(sensors.frames_queued()):
+            await sensors.read_frame()
+        with pytest.raises(DriverTimeoutError, match=r"no frame within 0\.05 s"):
+            await sensors.read_frame()
+    finally:
+        await station.stop()
