@@ -84,6 +84,7 @@ if not CHROMIUM.exists():  # pragma: no cover - set up by `make browser`
     )
 
 from playwright.sync_api import Browser, ConsoleMessage, Page, sync_playwright  # noqa: E402
+from playwright.sync_api import TimeoutError as PlaywrightTimeout  # noqa: E402
 
 
 def _free_port() -> int:
@@ -245,6 +246,35 @@ class Daemon:
     def log_tail(self, n: int = 40) -> str:
         return "\n".join(self.log.lines[-n:])
 
+    def diagnosis(self) -> str:
+        """What the station was doing, for a wait that timed out: its workflow and
+        estimate, the simulated capsule's true place, and the recent log."""
+        try:
+            status = self.status()
+        except (AssertionError, OSError) as error:
+            return f"no status: {error}\n{self.log_tail(20)}"
+        estimate = status.get("estimate") or {}
+        lines = [
+            f"state {status['state']} (phase {status['phase']}, paused {status['paused']}, "
+            f"busy {status['busy']}), fault {status['fault']}, hold {status['hold_reason']}",
+            f"estimate {estimate.get('status')} at {estimate.get('position_m')} "
+            f"(failure {estimate.get('failure')}, quality {estimate.get('quality')})",
+        ]
+        sim = self.station.devices.sim
+        if sim is not None:
+            world = sim.world
+            history = world.recent_history()
+            if len(history):
+                lines.append(f"true capsule at {history[-1, 1:4].tolist()}, t {world.t_s:.2f} s")
+        lines.append(
+            "loops (p99 lateness, missed): "
+            + ", ".join(
+                f"{name} {loop['lateness_p99_ms']:.0f} ms {loop['missed']}"
+                for name, loop in status["loops"].items()
+            )
+        )
+        return "\n".join([*lines, self.log_tail(20)])
+
 
 class _LogTail(logging.Handler):
     """The daemon's recent log lines, for failure reports."""
@@ -352,12 +382,22 @@ class UI:
         value: str = self.page.evaluate("window.capnav.ui.status && window.capnav.ui.status.state")
         return value
 
+    def _timed_out(self, what: str, timeout_s: float, error: Exception) -> AssertionError:
+        """A page wait that timed out, with what the station was doing then."""
+        failure = AssertionError(f"{what}: not within {timeout_s:.0f} s\n{self.daemon.diagnosis()}")
+        failure.__cause__ = error
+        return failure
+
     def wait_state(self, *states: str, timeout_s: float = 30.0) -> None:
-        self.page.wait_for_function(
-            "states => window.capnav.ui.status && states.includes(window.capnav.ui.status.state)",
-            arg=list(states),
-            timeout=timeout_s * 1000,
-        )
+        try:
+            self.page.wait_for_function(
+                "states => window.capnav.ui.status"
+                " && states.includes(window.capnav.ui.status.state)",
+                arg=list(states),
+                timeout=timeout_s * 1000,
+            )
+        except PlaywrightTimeout as error:
+            raise self._timed_out(f"state {' or '.join(states)}", timeout_s, error) from error
 
     def action_button(self, action: str) -> Any:
         return self.page.locator(f'#actions button[data-action="{action}"]')
@@ -368,26 +408,34 @@ class UI:
         """Waits until the JS ``condition`` (a function of ``arg``) has held for ``hold_s``:
         as a physician judges the capsule's progress, not on one outlying estimate."""
         self.page.evaluate("() => { window.__since = null; }")
-        self.page.wait_for_function(
-            """([cond, arg, holdMs]) => {
-                const ok = (new Function("arg", `return (${cond})(arg);`))(arg);
-                if (!ok) { window.__since = null; return false; }
-                if (window.__since === null) window.__since = performance.now();
-                return performance.now() - window.__since >= holdMs;
-            }""",
-            arg=[condition, arg, hold_s * 1000],
-            polling=100,
-            timeout=timeout_s * 1000,
-        )
+        try:
+            self.page.wait_for_function(
+                """([cond, arg, holdMs]) => {
+                    const ok = (new Function("arg", `return (${cond})(arg);`))(arg);
+                    if (!ok) { window.__since = null; return false; }
+                    if (window.__since === null) window.__since = performance.now();
+                    return performance.now() - window.__since >= holdMs;
+                }""",
+                arg=[condition, arg, hold_s * 1000],
+                polling=100,
+                timeout=timeout_s * 1000,
+            )
+        except PlaywrightTimeout as error:
+            raise self._timed_out(
+                f"{condition} (arg {arg}) held for {hold_s} s", timeout_s, error
+            ) from error
 
     def wait_enabled(self, action: str, timeout_s: float = 30.0) -> None:
         """Waits until the workflow button of ``action`` is enabled."""
-        self.page.wait_for_function(
-            'a => { const b = document.querySelector(`#actions button[data-action="${a}"]`);'
-            " return b !== null && !b.disabled; }",
-            arg=action,
-            timeout=timeout_s * 1000,
-        )
+        try:
+            self.page.wait_for_function(
+                'a => { const b = document.querySelector(`#actions button[data-action="${a}"]`);'
+                " return b !== null && !b.disabled; }",
+                arg=action,
+                timeout=timeout_s * 1000,
+            )
+        except PlaywrightTimeout as error:
+            raise self._timed_out(f"the {action} button enabled", timeout_s, error) from error
 
     def screenshot(self, name: str) -> Path:
         ARTIFACTS.mkdir(exist_ok=True)
