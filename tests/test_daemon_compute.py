@@ -394,3 +394,22 @@ async def test_jogs_wait_for_a_tele_operated_visit_not_for_the_method_of_the_nex
         assert "only a tele-operated visit" in r.json()["detail"]
         [confirm] = [a for a in status["actions"] if a["action"] == "confirm_goal"]
         assert confirm["allowed"] is False
+
+
+def test_a_new_navigator_in_the_worker_takes_the_stations_configuration_of_the_day() -> None:
+    """The worker starts with the configured actuator; a registration measures its |m| later,
+    and the next examination's Navigator must use that (its TF force model), with the MPC
+    built at the worker's start kept for the same actuation."""
+    from algorithms.actuation_force import ActuationStrategy
+    from server.daemon.compute import _WorkerState
+
+    state = _WorkerState(NavigatorConfig())
+    built = state.mpc
+    measured = NavigatorConfig(actuator_moment_Am2=0.97 * NavigatorConfig().actuator_moment_Am2)
+    state.navigate("new", (np.array([1.0, 0.0, 0.0]), measured))
+    assert state.navigator.config.actuator_moment_Am2 == measured.actuator_moment_Am2
+    assert state.mpc is built
+    # Another actuation needs its own MPC.
+    dma = NavigatorConfig(strategy=ActuationStrategy(kind="DMA"))
+    state.navigate("new", (np.array([1.0, 0.0, 0.0]), dma))
+    assert state.navigator.config.strategy == dma.strategy and state.mpc is not built

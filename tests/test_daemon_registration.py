@@ -18,9 +18,10 @@ import pytest
 
 from algorithms.localization import ArrayModel
 from algorithms.magnetics import dipole_field
+from algorithms.navigator import NavigatorConfig
 from server.config import StationConfig
 from server.daemon import registration as registration_module
-from server.daemon.compute import WorkerError
+from server.daemon.compute import RemoteNavigator, WorkerError
 from server.daemon.kinematics import RegisteredKinematics
 from server.daemon.registration import Registration, rejection_reason
 from server.daemon.station import Station
@@ -89,9 +90,17 @@ def _geometry_error(station: Station) -> tuple[float, float, float]:
 
 @pytest.mark.asyncio
 async def test_a_registration_replaces_a_tape_measured_geometry_and_is_kept(
-    tmp_path: Path, caplog: pytest.LogCaptureFixture
+    tmp_path: Path, caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     cfg = _askew_station(tmp_path)
+    navigator_configs: list[NavigatorConfig] = []
+    new_navigator = RemoteNavigator.new
+
+    def spy(worker: Any, start_direction: Any, config: NavigatorConfig) -> RemoteNavigator:
+        navigator_configs.append(config)
+        return new_navigator(worker, start_direction, config)
+
+    monkeypatch.setattr(RemoteNavigator, "new", spy)
     async with running(cfg) as (client, station):
         before = _geometry_error(station)
         # The tape-measured geometry is millimetres and a degree off: far outside the
@@ -134,6 +143,11 @@ async def test_a_registration_replaces_a_tape_measured_geometry_and_is_kept(
         assert calibration["registration"]["figures"]["n_poses"] == 18
         fitted = calibration["actuator_geometry"]
         assert fitted == station.mapping.kinematics.registration.as_dict()
+        # The next examination's Navigator models the force with the measured |m| (the
+        # world's magnet is 2 % off the configured one).
+        assert (await act(client, "start_insertion")).status_code == 200
+        assert [c.actuator_moment_Am2 for c in navigator_configs] == [fitted_moment]
+        assert (await act(client, "abort")).status_code == 200
     # A restart of the same set-up uses the stored registration.
     async with running(cfg) as (client, station):
         assert station.registration.state == "applied"

@@ -135,17 +135,30 @@ class _WorkerState:
             seq=self.seq,
         )
 
+    def _configure(self, config: NavigatorConfig) -> None:
+        """The station's configuration for the next Navigator (a registration may have
+        changed the actuator's |m| since the worker started); the MPC is rebuilt only if
+        the actuation it was built for changed."""
+        if config.strategy != self.config.strategy:
+            from algorithms.mpc import RobustMPC
+            from algorithms.trajectory_following import mpc_config_for
+
+            self.mpc = RobustMPC(mpc_config_for(config.strategy))
+        self.config = config
+
     def navigate(self, op: str, args: tuple[Any, ...]) -> Any:
         from algorithms.navigator import Navigator
 
         if op == "step":
             return self.navigator.step(*args)
         if op == "new":
-            (start_direction,) = args
+            start_direction, config = args
+            self._configure(config)
             self.navigator = Navigator(start_direction, self.config, self.mpc)
             return None
         if op == "restore":
-            snapshot, start_direction = args
+            snapshot, start_direction, config = args
+            self._configure(config)
             self.navigator = Navigator.restore(snapshot, start_direction, self.config, self.mpc)
             return None
         if op == "call":
@@ -571,15 +584,23 @@ class RemoteNavigator:
             self._take(view)
 
     @classmethod
-    def new(cls, worker: ComputeWorker, start_direction: ArrayLike) -> RemoteNavigator:
-        _, view = worker.navigate_sync("new", np.asarray(start_direction, float))
+    def new(
+        cls, worker: ComputeWorker, start_direction: ArrayLike, config: NavigatorConfig
+    ) -> RemoteNavigator:
+        _, view = worker.navigate_sync("new", np.asarray(start_direction, float), config)
         return cls(worker, view)
 
     @classmethod
     def restore(
-        cls, worker: ComputeWorker, snapshot: dict[str, Any], start_direction: ArrayLike
+        cls,
+        worker: ComputeWorker,
+        snapshot: dict[str, Any],
+        start_direction: ArrayLike,
+        config: NavigatorConfig,
     ) -> RemoteNavigator:
-        _, view = worker.navigate_sync("restore", snapshot, np.asarray(start_direction, float))
+        _, view = worker.navigate_sync(
+            "restore", snapshot, np.asarray(start_direction, float), config
+        )
         return cls(worker, view)
 
     def _take(self, view: NavView | None) -> None:

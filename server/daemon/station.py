@@ -421,7 +421,7 @@ class Station:
         snapshot = {**snapshot, "insertion": self.storage.insertion(interrupted["id"])}
         try:
             navigator = RemoteNavigator.restore(
-                self.compute, snapshot, interrupted["start_direction"]
+                self.compute, snapshot, interrupted["start_direction"], self.navigator_config
             )
         except ValueError as error:
             log.warning("examination %s cannot be resumed: %s", interrupted["id"], error)
@@ -952,7 +952,9 @@ class Station:
         if snapshot is not None and self.storage is not None and wf.examination_id is not None:
             snapshot = {**snapshot, "insertion": self.storage.insertion(wf.examination_id)}
             try:
-                wf.navigator = RemoteNavigator.restore(self.compute, snapshot, self._exam_direction)
+                wf.navigator = RemoteNavigator.restore(
+                    self.compute, snapshot, self._exam_direction, self.navigator_config
+                )
             except ValueError as error:
                 log.warning("examination cannot be resumed after the worker's crash: %s", error)
             else:
@@ -1268,8 +1270,9 @@ class Station:
     ) -> None:
         """Store a registration (``save``), then put it in force: the actuator mapping (both
         ways), the force limit (the larger of the configured and the measured |m|), and a new
-        tracker, whose carried actuator prior belonged to the old geometry. The Navigator
-        keeps the configured |m| for its force model."""
+        tracker, whose carried actuator prior belonged to the old geometry. The Navigator's
+        force model takes the measured |m| from the next examination on (one already running
+        keeps the |m| it started with: a registration runs only while none does)."""
         if save and self.storage is not None:
             self.storage.save_calibration(
                 "registration",
@@ -1280,6 +1283,9 @@ class Station:
                 },
             )
         self.mapping.use(RegisteredKinematics(registration))
+        self.navigator_config = dataclasses.replace(
+            self.navigator_config, actuator_moment_Am2=registration.moment_Am2
+        )
         moment = max(self.limits.actuator_moment_Am2, registration.moment_Am2)
         self.limits = dataclasses.replace(self.limits, actuator_moment_Am2=moment)
         self.supervisor.limits = self.limits
@@ -1357,7 +1363,7 @@ class Station:
     # ------------------------------------------------------------------ workflow glue
     def new_examination(self, start_direction: FloatArray) -> RemoteNavigator:
         assert self.storage is not None
-        navigator = RemoteNavigator.new(self.compute, start_direction)
+        navigator = RemoteNavigator.new(self.compute, start_direction, self.navigator_config)
         self._exam_direction = np.asarray(start_direction, float)
         self._last_snapshot = None
         exam_id = self.storage.create_examination([float(x) for x in start_direction])
