@@ -557,3 +557,16 @@ async def test_a_streamed_setpoint_below_the_patient_plane_is_refused(tmp_path: 
             state.tcp_position_base_m, state.tcp_rotation_base, station.motor_state.angle_rad
         ).center_m
         assert centre[2] > floor - 0.003
+
+
+def test_missed_control_deadlines_on_a_fast_simulated_clock_say_so() -> None:
+    # At pace N every deadline has 1/N of its real time: the stop must point at the pace,
+    # which is the operator's to lower, not at the controller.
+    for pace, hinted in ((1.0, False), (3.0, True)):
+        base = _supervisor()
+        sup = SafetySupervisor(base.config, base.limits, 0.0, watch_period_s=0.02, clock_pace=pace)
+        inputs = _moving_inputs()
+        inputs.control_consecutive_missed = base.config.max_missed_control
+        verdict = sup.watch(1.0, inputs, moving=True)
+        assert verdict.level == "stop" and "missed 5 deadlines in a row" in verdict.reason
+        assert ("3 x real time" in verdict.reason and "--pace" in verdict.reason) is hinted

@@ -155,8 +155,11 @@ class SafetySupervisor:
         limits: Limits,
         start_t_s: float,
         watch_period_s: float | None = None,
+        clock_pace: float = 1.0,
     ) -> None:
         self.config = config
+        self.clock_pace = clock_pace
+        """Simulated seconds per real second (a simulated station's paced clock; 1 else)."""
         self.limits = limits
         self.start_t_s = start_t_s
         self.rejected = 0
@@ -285,10 +288,15 @@ class SafetySupervisor:
                 "stop", f"magnetometers: newest frame is {frame_age * 1e3:.0f} ms old (sensor loss)"
             )
         if inputs.control_consecutive_missed >= cfg.max_missed_control:
-            return Verdict(
-                "stop",
-                f"control loop missed {inputs.control_consecutive_missed} deadlines in a row",
-            )
+            reason = f"control loop missed {inputs.control_consecutive_missed} deadlines in a row"
+            if self.clock_pace > 1.0:
+                # The deadlines are in simulated time: a faster clock leaves the controller
+                # (the MPC's solves) a fraction of the real time it has at pace 1.
+                reason += (
+                    f" (the simulated clock runs at {self.clock_pace:g} x real time, which "
+                    "shrinks every deadline as much: run at a lower --pace)"
+                )
+            return Verdict("stop", reason)
         if moving if localized is None else localized:
             good = inputs.last_good_estimate_t_s
             since_t = inputs.moving_since_t_s if inputs.moving_since_t_s is not None else now_s

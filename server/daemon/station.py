@@ -262,7 +262,11 @@ class Station:
         # connection) no arm pose is interpolated.
         self.reporter = ActuatorReporter(self.mapping, self.reports, safety.device_stale_s)
         self.supervisor = SafetySupervisor(
-            safety, self.limits, self.clock.now(), watch_period_s=self.loops["safety"].period_s
+            safety,
+            self.limits,
+            self.clock.now(),
+            watch_period_s=self.loops["safety"].period_s,
+            clock_pace=getattr(self.clock, "pace", None) or 1.0,
         )
 
     # ------------------------------------------------------------------ composition
