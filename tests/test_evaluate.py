@@ -169,6 +169,30 @@ def test_repeatability_is_between_visits_that_reached_the_goal() -> None:
     assert WithdrawalScore("tf", False, gave_up).repeatability_m is None
 
 
+def test_the_runs_and_the_summary_name_each_method_alike() -> None:
+    # DESIGN.md spells backward AP "backward_ap" in the summary; the runs of the same document
+    # spelt it "backward-ap" (the method's name on the command line).
+    from server.commands.evaluate import summarise
+    from server.evaluation.navigation import ExaminationResult, examination_record
+
+    visits = (_visit(0, True, 0.010), _visit(1, True, 0.030), _visit(0, True, 0.013))
+    result = ExaminationResult(
+        scenario="short",
+        seed=0,
+        length_m=0.12,
+        inserted=True,
+        insertion_time_s=20.0,
+        insertion_distance_m=0.1,
+        path_length_m=0.1,
+        goals_s=(0.35, 0.7),
+        withdrawals={m: WithdrawalScore(m, True, visits) for m in ("teleop", "backward-ap", "tf")},
+    )
+    record = {**examination_record(result), "actuation": "rrma"}  # as _one_run adds it
+    assert set(record["withdrawal"]) == {"teleop", "backward_ap", "tf"}
+    [row] = summarise([record])
+    assert set(row["withdrawal"]) == set(record["withdrawal"])
+
+
 @pytest.mark.parametrize(
     ("methods", "message"),
     [("tf,walk", "expected comma-separated methods"), ("tf,teleop,tf", "tf named more than once")],

@@ -87,8 +87,6 @@ TABLE_III_PAPER: dict[str, tuple[float, dict[str, tuple[float, float, float | No
 """The paper's Table III: insertion speed (mm/s), then per withdrawal method the accuracy
 mean and std (mm), the repeatability (mm; none in tube No.1, one goal) and the speed (mm/s)."""
 WITHDRAWAL_METHODS = ("teleop", "backward-ap", "tf")
-_KEY = {"teleop": "teleop", "backward-ap": "backward_ap", "tf": "tf"}
-"""Withdrawal method → its key in the JSON (DESIGN.md: ``backward_ap``)."""
 _ORDER = (Actuation.DMA, Actuation.CRMA, Actuation.RRMA)
 
 
@@ -255,7 +253,7 @@ def _withdrawal_summary(examinations: list[dict[str, Any]]) -> dict[str, Any]:
         }
         if repeats:
             cell["repeatability_mm"] = round(statistics.fmean(repeats), 2)
-        summary[_KEY[method]] = cell
+        summary[method] = cell
     return summary
 
 

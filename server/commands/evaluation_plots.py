@@ -14,7 +14,8 @@ import numpy as np
 
 from simulators.environments import load_scenario
 
-_COLOURS = {"tf": "tab:green", "backward-ap": "tab:orange", "teleop": "tab:purple"}
+_COLOURS = {"tf": "tab:green", "backward_ap": "tab:orange", "teleop": "tab:purple"}
+"""By the methods' keys in the evaluation JSON (``WITHDRAWAL_KEY``)."""
 
 
 def save_plots(runs: list[dict[str, Any]], directory: Path) -> list[Path]:

@@ -393,6 +393,11 @@ def _score(
     visit_start["s"] = s_end
 
 
+WITHDRAWAL_KEY = {"teleop": "teleop", "backward-ap": "backward_ap", "tf": "tf"}
+"""Withdrawal method → its key in the evaluation JSON, the runs' and the summary's alike
+(DESIGN.md: ``backward_ap``)."""
+
+
 def examination_record(result: ExaminationResult) -> dict[str, Any]:
     """One trial's JSON-able record, units in the key names."""
     record: dict[str, Any] = {
@@ -410,7 +415,7 @@ def examination_record(result: ExaminationResult) -> dict[str, Any]:
     }
     for name, w in result.withdrawals.items():
         rep = w.repeatability_m
-        record["withdrawal"][name] = {
+        record["withdrawal"][WITHDRAWAL_KEY[name]] = {
             "complete": w.complete,
             "repeatability_mm": None if rep is None else round(rep * 1e3, 3),
             **({"trace_m": [list(q) for q in w.trace_m]} if w.trace_m else {}),
