@@ -92,6 +92,14 @@ def test_table_and_scenario_are_exclusive(capsys: pytest.CaptureFixture[str]) ->
     assert "not allowed" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("option", [["--withdrawal", "tf"], ["--actuation", "dma"]])
+def test_a_table_fixes_its_methods_and_refuses_to_be_told_others(
+    option: list[str], capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["evaluate", "--table", "navigation", *option, "--trials", "1"]) == 2
+    assert f"{option[0]}: goes with --scenario" in capsys.readouterr().err
+
+
 def _short_tube(tmp_path: Path) -> Path:
     path = tmp_path / "short.json"
     path.write_text(

@@ -110,7 +110,7 @@ def register(commands: Any) -> None:
     what.add_argument("--scenario", help="a built-in scenario name or a scenario JSON file")
     parser.add_argument(
         "--actuation",
-        default="rrma",
+        default=None,
         choices=[a.value for a in Actuation],
         help="with --scenario: the method (default rrma)",
     )
@@ -404,6 +404,8 @@ def build_jobs(args: argparse.Namespace) -> list[Job]:
     methods = _methods(args.withdrawal)
     if methods and args.table is not None:
         raise ValueError("--withdrawal: goes with --scenario (the tables fix their methods)")
+    if args.actuation is not None and args.table is not None:
+        raise ValueError("--actuation: goes with --scenario (the tables fix their actuations)")
     traces = args.plots is not None
     cells: list[tuple[str, str, str, tuple[str, ...]]]
     if args.table in ("ap", "tf"):
@@ -416,7 +418,7 @@ def build_jobs(args: argparse.Namespace) -> list[Job]:
     else:
         load_scenario(args.scenario)  # a bad scenario is reported before any run starts
         kind = "examination" if methods else "insertion"
-        cells = [(kind, args.scenario, args.actuation, methods)]
+        cells = [(kind, args.scenario, args.actuation or Actuation.RRMA.value, methods)]
     return [
         (kind, name, actuation, args.seed + trial, args.time_limit, m, traces)
         for kind, name, actuation, m in cells
