@@ -856,6 +856,7 @@ def _parse(data: Mapping[str, Any], source: str) -> Scenario:
         tube = Tube(np.asarray(points) * 1e-3, radius_m, name=name)
     except ValueError as exc:
         raise fail("centerline_mm", _one_line(str(exc))) from None
+    _check_above_the_array(tube, fail)
     return Scenario(
         name=name,
         material=cast(Literal["pvc", "colon"], material),
@@ -866,6 +867,20 @@ def _parse(data: Mapping[str, Any], source: str) -> Scenario:
         source=source,
         description=description,
     )
+
+
+def _check_above_the_array(tube: Tube, fail: Any) -> None:
+    """The lumen lies above the sensor plane z = 0 (the patient lies on the array) along
+    its whole length, wall included, between the given points too (the spline may dip)."""
+    for s_m in np.linspace(0.0, tube.length_m, 400):
+        sample = tube.sample(float(s_m))
+        if sample.point[2] - sample.radius_m < 0.0:
+            raise fail(
+                "centerline_mm",
+                f"the lumen dips below the sensor plane (z = 0) {s_m * 1e3:.0f} mm along it "
+                f"(centre z = {sample.point[2] * 1e3:.1f} mm, radius "
+                f"{sample.radius_m * 1e3:.1f} mm): the patient lies on the array, above it",
+            )
 
 
 def _parse_points(value: Any, fail: Any) -> list[list[float]]:

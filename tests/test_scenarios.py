@@ -318,6 +318,16 @@ BAD_FIELDS = [
         "physics.fold_load_N: expected a finite number",
     ),
     ("a radius too long for a float", _set("radius_mm", 10**400), "radius_mm: expected a positive"),
+    (
+        "a lumen below the array",
+        _set("centerline_mm", [[-20, 0, -30], [20, 0, -30]]),
+        "centerline_mm: the lumen dips below the sensor plane (z = 0) 0 mm along it",
+    ),
+    (
+        "a lumen whose wall touches through the array",
+        _set("radius_mm", 95),
+        "the patient lies on the array, above it",
+    ),
 ]
 
 
