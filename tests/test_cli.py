@@ -158,6 +158,11 @@ def test_bench_drivers_reports_round_trips_and_the_modelled_sweep() -> None:
 def test_bench_mpc_reports_its_solve_times(tmp_path: Path) -> None:
     from server.commands.bench_mpc import bench_mpc
 
+    out = tmp_path / "bench-mpc.json"
+    assert main(["bench", "mpc", "--json", str(out)]) == 0
+    written = json.loads(out.read_text())
+    # Like every bench document: its schema, and the machine it was measured on.
+    assert written["schema"] == "capnav.bench.mpc/1" and "processor" in written["machine"]
     figures = bench_mpc(n_solves=20)
     assert figures["scenarios"] >= 3 and figures["horizon"] >= 10
     assert figures["failures"] == 0

@@ -24,7 +24,12 @@ def register(commands: Any) -> None:
     )
     parser.add_argument("--json", type=Path, default=None, metavar="OUT.json")
     parser.add_argument("--scenario", default="tube-no4", help="for sim: the scenario to run")
-    parser.add_argument("--seconds", type=float, default=60.0, help="for sim: simulated seconds")
+    parser.add_argument(
+        "--seconds",
+        type=float,
+        default=60.0,
+        help="for sim: simulated seconds; for loops: seconds of load (at most 600)",
+    )
     parser.add_argument("--repeats", type=int, default=3, help="for sim: runs, the median is kept")
     parser.set_defaults(run=run)
 
@@ -97,12 +102,12 @@ def bench_sim(scenario_name: str, seconds: float, repeats: int = 3) -> dict[str,
         "frame_us_median": round(statistics.median(frame_times) * 1e6, 1),
         "note": "frame_us_median times one frame alone; in the run, frames are swept in "
         "batches per control period, which costs less per frame",
-        "machine": machine(),
     }
 
 
 def _report(figures: dict[str, Any], path: Path | None) -> int:
-    text = json.dumps(figures, indent=2)
+    """Print and write the figures, with the machine they were taken on."""
+    text = json.dumps({**figures, "machine": machine()}, indent=2)
     print(text)
     if path is not None:
         path.write_text(text + "\n", encoding="utf-8")
@@ -123,9 +128,6 @@ def run(args: argparse.Namespace) -> int:
 
         return _report(bench_localization(), args.json)
     result = bench_sim(args.scenario, args.seconds, args.repeats)
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.json is not None:
-        args.json.write_text(text + "\n", encoding="utf-8")
+    _report(result, args.json)
     print(f"rtf {result['rtf']}x real time", file=sys.stderr)
     return 0

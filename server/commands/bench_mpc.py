@@ -201,6 +201,7 @@ def bench_mpc(n_solves: int = 300, solver: str | None = None) -> dict[str, Any]:
     run = run_closed_loop(mpc, path, 1.0, n_solves, start_m=start)
     ms = np.sort(run.solve_s * 1e3)
     return {
+        "schema": "capnav.bench.mpc/1",
         "solver": config.solver,
         "scenarios": mpc.scenario_count,
         "horizon": config.horizon,

@@ -50,7 +50,8 @@ def register(commands: Any) -> None:
     parser.add_argument(
         "--oracle",
         action="store_true",
-        help="drive from the true capsule pose (required until localization exists)",
+        help="drive from the true capsule pose (required; capnav evaluate drives from the "
+        "localizer's estimates)",
     )
     parser.add_argument(
         "--seed", type=int, default=0, help="fixes the station's errors and the tissue"
@@ -89,7 +90,10 @@ def _scenario_names(text: str) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     if not args.oracle:
-        raise ValueError("--oracle is required: the navigator with localization is not built yet")
+        raise ValueError(
+            "--oracle is required: simulate drives from the true capsule pose; "
+            "capnav evaluate --scenario runs the same closed loop through the localizer"
+        )
     if args.pace <= 0 or not math.isfinite(args.pace):
         raise ValueError(f"--pace: expected a positive number, got {args.pace}")
     if args.time_limit is not None and not args.time_limit > 0:
