@@ -40,7 +40,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from algorithms.actuation_force import ActuationStrategy, ActuatorCommand, limit_shaft_turn
 from algorithms.localization.types import Estimate
-from algorithms.mpc import RobustMPC
+from algorithms.mpc import MPCConfig, RobustMPC
 from algorithms.path import Path, PathConfig, generate_path
 from algorithms.propulsion import AutomaticPropulsion, PropulsionSettings
 from algorithms.teleop import JogCommand, JogMapper, TeleopSettings
@@ -131,6 +131,14 @@ class NavigatorConfig:
         if self.propulsion is not None:
             return self.propulsion
         return PropulsionSettings(strategy=self.strategy)
+
+    def mpc_config(self) -> MPCConfig:
+        """Trajectory following's MPC for this configuration: the actuation's friction law
+        and solver, and the rescue solve's time cap if one is set."""
+        changes: dict[str, object] = {}
+        if self.mpc_rescue_time_limit_s is not None:
+            changes["rescue_time_limit_s"] = self.mpc_rescue_time_limit_s
+        return mpc_config_for(self.strategy, **changes)
 
 
 @dataclass(frozen=True)
@@ -324,10 +332,7 @@ class Navigator:
         """Build the trajectory-following MPC now (≈0.1–1 s of symbolic work), so the first
         TF visit does not stall the control loop that steps the Navigator."""
         if self._mpc is None:
-            changes: dict[str, object] = {}
-            if self.config.mpc_rescue_time_limit_s is not None:
-                changes["rescue_time_limit_s"] = self.config.mpc_rescue_time_limit_s
-            self._mpc = RobustMPC(mpc_config_for(self.config.strategy, **changes))
+            self._mpc = RobustMPC(self.config.mpc_config())
 
     def insertion_samples(self) -> tuple[FloatArray, FloatArray]:
         """The recorded insertion: times (N,) in s and positions (N, 3) in m."""

@@ -11,6 +11,7 @@ dead-man through the daemon.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import itertools
 import json
 import os
@@ -409,7 +410,11 @@ def test_a_new_navigator_in_the_worker_takes_the_stations_configuration_of_the_d
     state.navigate("new", (np.array([1.0, 0.0, 0.0]), measured))
     assert state.navigator.config.actuator_moment_Am2 == measured.actuator_moment_Am2
     assert state.mpc is built
-    # Another actuation needs its own MPC.
+    # Another actuation needs its own MPC, and so does another cap on its rescue solve.
     dma = NavigatorConfig(strategy=ActuationStrategy(kind="DMA"))
     state.navigate("new", (np.array([1.0, 0.0, 0.0]), dma))
     assert state.navigator.config.strategy == dma.strategy and state.mpc is not built
+    assert state.mpc.config == dma.mpc_config()
+    uncapped = dataclasses.replace(dma, mpc_rescue_time_limit_s=2.0)
+    state.navigate("new", (np.array([1.0, 0.0, 0.0]), uncapped))
+    assert state.mpc.config.rescue_time_limit_s == 2.0

@@ -93,11 +93,14 @@ def test_table_and_scenario_are_exclusive(capsys: pytest.CaptureFixture[str]) ->
 
 
 @pytest.mark.parametrize("option", [["--withdrawal", "tf"], ["--actuation", "dma"]])
-def test_a_table_fixes_its_methods_and_refuses_to_be_told_others(
-    option: list[str], capsys: pytest.CaptureFixture[str]
-) -> None:
-    assert main(["evaluate", "--table", "navigation", *option, "--trials", "1"]) == 2
-    assert f"{option[0]}: goes with --scenario" in capsys.readouterr().err
+def test_a_table_fixes_its_methods_and_refuses_to_be_told_others(option: list[str]) -> None:
+    # The jobs are built, not run: were the refusal lost, this would not run Table III.
+    from server.cli import build_parser
+    from server.commands.evaluate import build_jobs
+
+    args = build_parser().parse_args(["evaluate", "--table", "navigation", *option])
+    with pytest.raises(ValueError, match=f"^{option[0]}: goes with --scenario"):
+        build_jobs(args)
 
 
 def _short_tube(tmp_path: Path) -> Path:

@@ -99,12 +99,11 @@ class NavView:
 class _WorkerState:
     def __init__(self, navigator_config: NavigatorConfig) -> None:
         from algorithms.mpc import RobustMPC
-        from algorithms.trajectory_following import mpc_config_for
 
         self.config = navigator_config
         # Built once here, before the first request is served: ~1 s of symbolic work that
         # would otherwise land in the first TF visit's step.
-        self.mpc = RobustMPC(mpc_config_for(navigator_config.strategy))
+        self.mpc = RobustMPC(navigator_config.mpc_config())
         self.tracker: Any = None
         self.navigator: Any = None
         self.path_version = 0
@@ -138,12 +137,11 @@ class _WorkerState:
     def _configure(self, config: NavigatorConfig) -> None:
         """The station's configuration for the next Navigator (a registration may have
         changed the actuator's |m| since the worker started); the MPC is rebuilt only if
-        the actuation it was built for changed."""
-        if config.strategy != self.config.strategy:
+        the one it asks for is another."""
+        if config.mpc_config() != self.mpc.config:
             from algorithms.mpc import RobustMPC
-            from algorithms.trajectory_following import mpc_config_for
 
-            self.mpc = RobustMPC(mpc_config_for(config.strategy))
+            self.mpc = RobustMPC(config.mpc_config())
         self.config = config
 
     def navigate(self, op: str, args: tuple[Any, ...]) -> Any:
