@@ -294,7 +294,8 @@ class SafetySupervisor:
                 # (the MPC's solves) a fraction of the real time it has at pace 1.
                 reason += (
                     f" (the simulated clock runs at {self.clock_pace:g} x real time, which "
-                    "shrinks every deadline as much: run at a lower --pace)"
+                    "shrinks every deadline as much: lower the pace, --pace or "
+                    "[simulation] pace)"
                 )
             return Verdict("stop", reason)
         if moving if localized is None else localized:
