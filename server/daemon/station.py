@@ -90,12 +90,12 @@ log = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
 BACKGROUND_FRAMES = 50
+"""Frames of a background capture (0.5 s at 100 Hz: the mean to σ/7)."""
 MAX_PARKED_FIELD_T = 50e-6
 """The arm-held magnet's modelled field at the array, at most, for a background capture with
 it parked: its model is trusted to 0.5 % of |m| (and, registered, to 0.2 mm and 0.1°), so the
 background then carries at most ~0.3 µT of it, under the sensors' 0.5 µT noise [A]. Parked at
 the UR5's reach, 0.85 m, the field is ~22 µT; at 0.5 m, 108 µT."""
-"""Frames of a background capture (0.5 s at 100 Hz: the mean to σ/7)."""
 _FRAME_RATE_HZ = 100.0
 """The magnetometer array's sweep rate."""
 _RECORD_STATE_EVERY_S = 0.01
