@@ -529,6 +529,18 @@ class ActuatorRegistration:
             "moment_Am2": self.moment_Am2,
         }
 
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> ActuatorRegistration:
+        """The registration :meth:`as_dict` wrote (``base_rotvec_rad`` is derived: ignored)."""
+        return cls(
+            base_rotation=np.asarray(values["base_rotation"], float),
+            base_translation_m=np.asarray(values["base_translation_m"], float),
+            magnet_offset_m=np.asarray(values["magnet_offset_m"], float),
+            shaft_tilt_rad=np.asarray(values["shaft_tilt_rad"], float),
+            motor_zero_rad=float(values["motor_zero_rad"]),
+            moment_Am2=float(values["moment_Am2"]),
+        )
+
 
 PARAMETER_NAMES: tuple[str, ...] = (
     "base_rot_x",

@@ -1333,15 +1333,7 @@ class Station:
                 level=3,
             )
             return
-        values = stored["registration"]
-        registration = ActuatorRegistration(
-            base_rotation=np.asarray(values["base_rotation"], float),
-            base_translation_m=np.asarray(values["base_translation_m"], float),
-            magnet_offset_m=np.asarray(values["magnet_offset_m"], float),
-            shaft_tilt_rad=np.asarray(values["shaft_tilt_rad"], float),
-            motor_zero_rad=float(values["motor_zero_rad"]),
-            moment_Am2=float(values["moment_Am2"]),
-        )
+        registration = ActuatorRegistration.from_dict(stored["registration"])
         self.use_registration(registration, stored.get("figures"), save=False)
         self.registration = RegistrationProgress(
             state="applied", message="stored registration in force", figures=stored.get("figures")
