@@ -360,7 +360,7 @@ class Registration:
         assert arm0 is not None and arm1 is not None and motor0 is not None
         assert motor1 is not None
         moved = float(np.linalg.norm(arm1.tcp_position_base_m - arm0.tcp_position_base_m))
-        turned = _rotation_angle(arm1.tcp_rotation_base @ arm0.tcp_rotation_base.T)
+        turned = rotation_angle_between(arm1.tcp_rotation_base, arm0.tcp_rotation_base)
         if (
             moved > HELD_DISTANCE_M
             or turned > HELD_ANGLE_RAD
@@ -400,7 +400,3 @@ class Registration:
 def _angle_between(a: FloatArray, b: FloatArray) -> float:
     cosine = float(a @ b) / (float(np.linalg.norm(a)) * float(np.linalg.norm(b)))
     return math.acos(max(-1.0, min(1.0, cosine)))
-
-
-def _rotation_angle(rotation: FloatArray) -> float:
-    return math.acos(max(-1.0, min(1.0, 0.5 * (float(np.trace(rotation)) - 1.0))))
