@@ -530,6 +530,26 @@ class ActuatorRegistration:
         }
 
     @classmethod
+    def nominal(
+        cls,
+        base_yaw_rad: float,
+        base_translation_m: ArrayLike,
+        magnet_offset_m: float,
+        moment_Am2: float,
+    ) -> ActuatorRegistration:
+        """The nominal case of the model: the base turned about z only, the magnet on the
+        flange z axis, no tilt, the encoder's zero on flange x."""
+        c, s = math.cos(base_yaw_rad), math.sin(base_yaw_rad)
+        return cls(
+            base_rotation=np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]),
+            base_translation_m=np.array(base_translation_m, dtype=float),
+            magnet_offset_m=np.array([0.0, 0.0, magnet_offset_m]),
+            shaft_tilt_rad=np.zeros(2),
+            motor_zero_rad=0.0,
+            moment_Am2=moment_Am2,
+        )
+
+    @classmethod
     def from_dict(cls, values: dict[str, Any]) -> ActuatorRegistration:
         """The registration :meth:`as_dict` wrote (``base_rotvec_rad`` is derived: ignored)."""
         return cls(

@@ -111,6 +111,7 @@ class ActuatorKinematics:
         self.offset_m = physics.magnet_offset_mm * 1e-3
         self.nominal_moment_Am2 = physics.actuator_moment_Am2
         yaw = math.radians(arm.base_yaw_deg)
+        self.base_yaw_rad = yaw
         c, s = math.cos(yaw), math.sin(yaw)
         self._cos_yaw, self._sin_yaw = c, s
         self.nominal_base_rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -250,13 +251,11 @@ class ActuatorKinematics:
         """The nominal geometry in the terms of the registration model
         (:class:`algorithms.calibration.ActuatorRegistration`): the yawed base, the magnet on
         the flange z axis, no tilt, the encoder's zero on flange x, the nominal |m|."""
-        return ActuatorRegistration(
-            base_rotation=self.nominal_base_rotation,
-            base_translation_m=self.nominal_base_translation,
-            magnet_offset_m=np.array([0.0, 0.0, self.offset_m]),
-            shaft_tilt_rad=np.zeros(2),
-            motor_zero_rad=0.0,
-            moment_Am2=self.nominal_moment_Am2,
+        return ActuatorRegistration.nominal(
+            self.base_yaw_rad,
+            self.nominal_base_translation,
+            self.offset_m,
+            self.nominal_moment_Am2,
         )
 
     # --- inverse (nominal geometry) -----------------------------------------------------------

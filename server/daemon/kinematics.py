@@ -210,15 +210,11 @@ def _frame_about(z: FloatArray, reference: FloatArray) -> FloatArray:
 def nominal_registration(geometry: GeometryConfig) -> ActuatorRegistration:
     """The [geometry] keys as a registration: the base yawed about z, the magnet on the
     flange z axis, no tilt, the encoder's zero on flange x."""
-    yaw = math.radians(geometry.base_yaw_deg)
-    c, s = math.cos(yaw), math.sin(yaw)
-    return ActuatorRegistration(
-        base_rotation=np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]),
-        base_translation_m=np.array(geometry.base_position_m, dtype=float),
-        magnet_offset_m=np.array([0.0, 0.0, geometry.magnet_offset_m]),
-        shaft_tilt_rad=np.zeros(2),
-        motor_zero_rad=0.0,
-        moment_Am2=geometry.actuator_moment_Am2,
+    return ActuatorRegistration.nominal(
+        math.radians(geometry.base_yaw_deg),
+        geometry.base_position_m,
+        geometry.magnet_offset_m,
+        geometry.actuator_moment_Am2,
     )
 
 
