@@ -29,6 +29,7 @@ from scipy.optimize import least_squares
 
 from algorithms import magnetics
 from algorithms.actuation import actuator_spin_axis
+from algorithms.settings_checks import check_fields
 
 FloatArray = NDArray[np.float64]
 
@@ -271,10 +272,18 @@ class ActuationStrategy:
     def __post_init__(self) -> None:
         if self.kind not in ("DMA", "CRMA", "RRMA"):
             raise ValueError(f"kind: expected 'DMA', 'CRMA' or 'RRMA', got {self.kind!r}")
-        if not self.crma_frequency_hz > 0.0 or not self.rrma_frequency_hz > 0.0:
-            raise ValueError("crma_frequency_hz and rrma_frequency_hz must be positive")
-        if not 0.0 < self.rrma_amplitude_rad <= math.pi:
+        check_fields(
+            self,
+            positive=("crma_frequency_hz", "rrma_frequency_hz", "rrma_amplitude_rad"),
+            finite=("flip_threshold",),
+        )
+        if not self.rrma_amplitude_rad <= math.pi:
             raise ValueError("rrma_amplitude_rad: must be in (0, π]")
+        if not -1.0 <= self.flip_threshold <= 1.0:
+            raise ValueError(
+                "ActuationStrategy.flip_threshold: expected a cosine in [-1, 1], "
+                f"got {self.flip_threshold!r}"
+            )
 
     @property
     def profile(self) -> Profile:
@@ -453,6 +462,11 @@ class PlacementLimits:
     ref §1.3 / §6 "keep every active sensor ≥ 11–14 cm from the actuator")."""
 
     def __post_init__(self) -> None:
+        check_fields(
+            self,
+            positive=("min_distance_m", "max_distance_m", "max_lean_rad"),
+            finite=("min_height_m",),
+        )
         if not 0.0 < self.min_distance_m < self.max_distance_m:
             raise ValueError("PlacementLimits: need 0 < min_distance_m < max_distance_m")
         if not 0.0 < self.max_lean_rad < math.pi / 2.0:
@@ -545,7 +559,9 @@ def place_actuator_for_force(
     preferred_distance_m, distance_weight : float
         The prior of ``vertical_free`` (unused otherwise).
     max_evaluations : int
-        Cap on force evaluations of the solve (a control loop caps its time with it).
+        Cap on the solve's evaluations (scipy's ``max_nfev``), shared by the warm-started
+        solve and, when that one ends short of ``tolerance_N``, the retry from the cold
+        guess (a control loop caps its time with it).
 
     Returns
     -------
@@ -602,19 +618,15 @@ def place_actuator_for_force(
             return np.concatenate([err[:2], [prior], limits_violation])
         return np.concatenate([err, limits_violation])
 
-    if isinstance(initial, PlacementSolution):
-        x0 = np.array(initial.unknowns, dtype=float)
-    elif initial is not None:
-        x0 = _vec3(initial, "initial")
-    elif vertical_free:
-        # At the preferred distance the horizontal pull grows about linearly with the lean,
-        # 0.6 mN per degree at 15 cm (ref §3.2 table: 18 mN at 30°).
-        horiz = f_des[:2]
-        h_norm = float(np.linalg.norm(horiz))
-        beta0 = min(math.radians(h_norm / 0.6e-3), 0.9 * lim.max_lean_rad)
-        phi0 = math.atan2(float(horiz[1]), float(horiz[0])) if h_norm > 0.0 else 0.0
-        x0 = np.array([preferred_distance_m, beta0 * math.cos(phi0), beta0 * math.sin(phi0)])
-    else:
+    def cold_guess() -> FloatArray:
+        if vertical_free:
+            # At the preferred distance the horizontal pull grows about linearly with the
+            # lean, 0.6 mN per degree at 15 cm (ref §3.2 table: 18 mN at 30°).
+            horiz = f_des[:2]
+            h_norm = float(np.linalg.norm(horiz))
+            beta0 = min(math.radians(h_norm / 0.6e-3), 0.9 * lim.max_lean_rad)
+            phi0 = math.atan2(float(horiz[1]), float(horiz[0])) if h_norm > 0.0 else 0.0
+            return np.array([preferred_distance_m, beta0 * math.cos(phi0), beta0 * math.sin(phi0)])
         # The mean force points roughly at the actuator, leaning about 1.4x less than it
         # (ref §3.2 table); its size falls as 1/d⁴ from a probe at 15 cm.
         horiz = f_des - (f_des @ _UP) * _UP
@@ -624,26 +636,46 @@ def place_actuator_for_force(
         probe = np.array([0.15, beta0 * math.cos(phi0), beta0 * math.sin(phi0)])
         f_probe = float(np.linalg.norm(force_at(probe)))
         d0 = 0.15 * (f_probe / f_norm) ** 0.25 if f_probe > 0.0 else 0.15
-        x0 = np.array([d0, probe[1], probe[2]])
-    x0[0] = float(np.clip(x0[0], lim.min_distance_m, lim.max_distance_m))
+        return np.array([d0, probe[1], probe[2]])
+
     bound = lim.max_lean_rad * 1.2
-    x0[1:] = np.clip(x0[1:], -bound, bound)
-    sol = least_squares(
-        residuals,
-        x0,
-        bounds=([lim.min_distance_m, -bound, -bound], [lim.max_distance_m, bound, bound]),
-        method="trf",
-        x_scale=[0.01, 0.1, 0.1],
-        diff_step=1e-6,
-        xtol=1e-10,
-        ftol=1e-10,
-        gtol=1e-10,
-        max_nfev=max_evaluations,
-    )
-    x = np.asarray(sol.x, dtype=float)
+
+    def solve_from(x0: FloatArray, budget: int) -> tuple[FloatArray, float, int]:
+        x0 = x0.copy()
+        x0[0] = float(np.clip(x0[0], lim.min_distance_m, lim.max_distance_m))
+        x0[1:] = np.clip(x0[1:], -bound, bound)
+        sol = least_squares(
+            residuals,
+            x0,
+            bounds=([lim.min_distance_m, -bound, -bound], [lim.max_distance_m, bound, bound]),
+            method="trf",
+            x_scale=[0.01, 0.1, 0.1],
+            diff_step=1e-6,
+            xtol=1e-10,
+            ftol=1e-10,
+            gtol=1e-10,
+            max_nfev=budget,
+        )
+        x = np.asarray(sol.x, dtype=float)
+        mismatch = force_at(x) - f_des
+        residual = float(np.linalg.norm(mismatch[:2] if vertical_free else mismatch))
+        return x, residual, int(sol.nfev)
+
+    if isinstance(initial, PlacementSolution):
+        x, residual, used = solve_from(np.array(initial.unknowns, dtype=float), max_evaluations)
+    elif initial is not None:
+        x, residual, used = solve_from(_vec3(initial, "initial"), max_evaluations)
+    else:
+        x, residual, used = solve_from(cold_guess(), max_evaluations)
+    if initial is not None and not residual <= tolerance_N and used < max_evaluations:
+        # A warm start far from the answer (the wish swung across the vertical, say) can
+        # strand the trust region on a slope it has shrunk on; the cold guess from the
+        # force's direction does not depend on where the last solve ended. It gets what is
+        # left of the budget, so the cap still holds for the call.
+        x_cold, residual_cold, _ = solve_from(cold_guess(), max_evaluations - used)
+        if residual_cold < residual:
+            x, residual = x_cold, residual_cold
     achieved = force_at(x)
-    mismatch = achieved - f_des
-    residual = float(np.linalg.norm(mismatch[:2] if vertical_free else mismatch))
     center = _placement_center(p_c, x)
     cmd = strategy.command(t_s, p_c, axis, capsule_moment_dir, center, 0.0, moment_sign_hint)
     beta = math.hypot(float(x[1]), float(x[2]))

@@ -43,6 +43,7 @@ from algorithms.localization.types import Estimate
 from algorithms.mpc import MPCConfig, RobustMPC
 from algorithms.path import Path, PathConfig, generate_path
 from algorithms.propulsion import AutomaticPropulsion, PropulsionSettings
+from algorithms.settings_checks import check_fields, is_integer, is_real_number
 from algorithms.teleop import JogCommand, JogMapper, TeleopSettings
 from algorithms.trajectory_following import FollowerSettings, TrajectoryFollower, mpc_config_for
 
@@ -126,6 +127,31 @@ class NavigatorConfig:
     third of the simulated arm's 1 rad/s tool-rotation cap, so the arm keeps up and the
     magnet, 9 cm out on the shaft, stays on its commanded path
     (:func:`algorithms.actuation_force.limit_shaft_turn`)."""
+    max_step_gap_s: float = 0.25
+    """Longest time between two commands over which the shaft's turn rate is allowed (five
+    20 Hz control periods, as the follower's): after a hold or a pause the shaft may turn one
+    step's worth, not the whole hold's."""
+
+    def __post_init__(self) -> None:
+        check_fields(
+            self,
+            positive=(
+                "actuator_moment_Am2",
+                "capsule_moment_Am2",
+                "goal_tolerance_m",
+                "capture_radius_m",
+                "visit_timeout_s",
+                "progress_step_m",
+                "progress_check_s",
+                "record_hz",
+                "max_shaft_rate_rad_s",
+                "max_step_gap_s",
+            ),
+            non_negative=("pass_hysteresis_m",),
+        )
+        for name in ("progress_timeout_s", "mpc_rescue_time_limit_s"):
+            if getattr(self, name) is not None:
+                check_fields(self, positive=(name,))
 
     def propulsion_settings(self) -> PropulsionSettings:
         if self.propulsion is not None:
@@ -238,6 +264,9 @@ class _Visit:
     """When progress was last judged, s."""
     paused_s: float = 0.0
     """Time spent paused by the pauses that have ended, s."""
+    moment_sign: int | None = None
+    """Tele-operation: the last command's moment sign (the hysteresis the autonomous methods
+    keep in their own state)."""
 
 
 class Navigator:
@@ -422,7 +451,7 @@ class Navigator:
             raise NavigationError(f"names: expected {len(values)} names, got {len(names)}")
         goals = []
         for i, s in enumerate(values):
-            if not (isinstance(s, int | float) and math.isfinite(s) and 0.0 <= s <= 1.0):
+            if not (is_real_number(s) and math.isfinite(s) and 0.0 <= s <= 1.0):
                 raise NavigationError(f"goals_s[{i}]: expected a number in [0, 1], got {s!r}")
             name = names[i] if names is not None else f"goal {i + 1}"
             goals.append(Goal(float(s), np.asarray(self._path.point(float(s)), dtype=float), name))
@@ -449,6 +478,9 @@ class Navigator:
             if len(order) >= 2:
                 order.append(0)
         else:
+            kinds = [i for i in visits if not is_integer(i)]
+            if kinds:
+                raise NavigationError(f"visits: expected goal indices (integers), got {kinds[0]!r}")
             order = [int(i) for i in visits]
             if not order:
                 raise NavigationError("visits: must not be empty")
@@ -520,11 +552,22 @@ class Navigator:
             The newest localization estimate; without a fresh one the step holds.
         actuator_center_m : array_like, shape (3,), optional
             The actuator's reported centre (a tele-operated jog and a follower start from it).
+
+        Raises
+        ------
+        NavigationError
+            Before anything changes, on a time that is not a finite number, an actuator
+            centre that is not 3 finite numbers, or an estimate that claims a pose
+            (``status.has_estimate``) with a non-finite position, velocity, moment direction
+            or heading: a broken localizer is the caller's to stop for, not a pose to steer by.
         """
-        step = self._step(t_s, estimate, actuator_center_m)
+        center = self._checked_inputs(t_s, estimate, actuator_center_m)
+        step = self._step(t_s, estimate, center)
         if step.command is None:
             return step
-        dt = 0.0 if self._last_command_t is None else max(0.0, t_s - self._last_command_t)
+        gap = 0.0 if self._last_command_t is None else max(0.0, t_s - self._last_command_t)
+        # A hold sends nothing and the shaft stays: the turn allowed after it is one step's.
+        dt = min(gap, self.config.max_step_gap_s)
         limited = limit_shaft_turn(
             step.command, self._last_shaft, self.config.max_shaft_rate_rad_s * dt
         )
@@ -532,11 +575,37 @@ class Navigator:
         self._last_command_t = t_s
         return replace(step, command=limited)
 
+    @staticmethod
+    def _checked_inputs(
+        t_s: float, estimate: Estimate | None, actuator_center_m: ArrayLike | None
+    ) -> FloatArray | None:
+        """The actuator centre as an array, once every input of :meth:`step` is checked."""
+        if not (is_real_number(t_s) and math.isfinite(t_s)):
+            raise NavigationError(f"t_s: expected a finite time, got {t_s!r}")
+        center = None
+        if actuator_center_m is not None:
+            center = _finite_vector(actuator_center_m)
+            if center is None:
+                raise NavigationError(
+                    f"actuator_center_m: expected 3 finite numbers, got {actuator_center_m!r}"
+                )
+        if estimate is not None and estimate.status.has_estimate:
+            for name in ("position_m", "velocity_m_s", "moment_dir", "heading"):
+                value = getattr(estimate, name)
+                if name == "heading" and value is None:
+                    continue
+                if _finite_vector(value) is None:
+                    raise NavigationError(
+                        f"estimate.{name}: expected 3 finite numbers, got {value!r} "
+                        f"(status {estimate.status.value})"
+                    )
+        return center
+
     def _step(
         self,
         t_s: float,
         estimate: Estimate | None,
-        actuator_center_m: ArrayLike | None,
+        center: FloatArray | None,
     ) -> NavigatorStep:
         events = tuple(self._pending_events)
         self._pending_events = []
@@ -552,7 +621,6 @@ class Navigator:
         ):
             return NavigatorStep(t_s, self._phase, "hold", None, self.current_visit, events=events)
         assert estimate is not None
-        center = None if actuator_center_m is None else np.asarray(actuator_center_m, dtype=float)
         if self._phase is NavigatorPhase.INSERTION:
             return self._insertion_step(t_s, estimate, events)
         return self._withdrawal_step(t_s, estimate, center, events)
@@ -575,12 +643,12 @@ class Navigator:
         center: FloatArray | None,
         events: tuple[str, ...],
     ) -> NavigatorStep:
+        p = np.asarray(est.position_m, dtype=float)
         if self._visit is None:
-            self._begin_visit(t_s, len(self._results))
+            self._begin_visit(t_s, len(self._results), p)
         visit = self._visit
         assert visit is not None and self._path is not None
         goal = self._goals[visit.goal_index]
-        p = np.asarray(est.position_m, dtype=float)
         visit.last_position = p.copy()
         if visit.s_start is None:
             visit.s_start = float(self._path.closest(p)[0])
@@ -631,7 +699,12 @@ class Navigator:
         if target is None:
             return NavigatorStep(t_s, self._phase, "teleop", None, visit.index, events=events)
         strategy = self.config.strategy if target.rotate else ActuationStrategy(kind="DMA")
-        command = strategy.command(t_s, p, heading, est.moment_dir, target.actuator_center)
+        # With the last sign as the hint, a moment estimate near a right angle to the field
+        # does not flip the swing centre by π from one step to the next.
+        command = strategy.command(
+            t_s, p, heading, est.moment_dir, target.actuator_center, 0.0, visit.moment_sign
+        )
+        visit.moment_sign = command.moment_sign
         return NavigatorStep(t_s, self._phase, "teleop", command, visit.index, events=events)
 
     # --------------------------------------------------------------------------- visits
@@ -658,7 +731,8 @@ class Navigator:
         h = h / norm
         return h if h @ tangent >= 0.0 else -h
 
-    def _begin_visit(self, t_s: float, index: int) -> None:
+    def _begin_visit(self, t_s: float, index: int, here: FloatArray) -> None:
+        """Start visit ``index`` with the capsule estimated at ``here`` (m)."""
         assert self._path is not None and self._method is not None
         goal_index = self._visits[index]
         goal = self._goals[goal_index]
@@ -682,9 +756,8 @@ class Navigator:
             # the capsule is to the goal. Its forward axis starts as the path's deeper-pointing
             # tangent there; from then on the AP follows the lumen by itself, path-free. (A
             # straight-line test against the insertion's last axis sent the capsule deeper
-            # for a goal behind a U-turn.)
-            last = self._samples_p[-1] if self._samples_p else goal.point_m
-            here = self._results[-1].final_position_m if self._results else last
+            # for a goal behind a U-turn; judging "where the capsule is" by the last visit's
+            # end, or the insertion's, sent it the wrong way in a second withdrawal.)
             s_here = float(self._path.closest(here)[0])
             direction = 1 if goal.s > s_here else -1
             visit.propulsion = AutomaticPropulsion(
@@ -876,3 +949,14 @@ __all__ = [
     "NavigatorStep",
     "WithdrawalMethod",
 ]
+
+
+def _finite_vector(value: object) -> FloatArray | None:
+    """``value`` as a (3,) float array if it is 3 finite numbers, else None."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        return None
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        return None
+    return arr

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from algorithms.settings_checks import check_fields
 from algorithms.teleop import MAX_JOG_DURATION_S, MAX_JOG_SPEED_M_S, JogCommand
 
 FloatArray = NDArray[np.float64]
@@ -68,20 +69,25 @@ class OperatorParams:
     """[A] looks in a row within tolerance before the operator declares the goal reached."""
 
     def __post_init__(self) -> None:
-        for name in ("perception_noise_m", "perception_bias_m", "reaction_delay_s"):
-            if not getattr(self, name) >= 0.0:
-                raise ValueError(f"{name} must be >= 0")
-        for name in ("bias_correlation_s", "tolerance_m", "interval_min_s"):
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"{name} must be > 0")
+        check_fields(
+            self,
+            positive=(
+                "bias_correlation_s",
+                "tolerance_m",
+                "interval_min_s",
+                "interval_max_s",
+                "jog_speed_m_s",
+                "jog_duration_s",
+            ),
+            non_negative=("perception_noise_m", "perception_bias_m", "reaction_delay_s"),
+            integers={"confirm_looks": 1},
+        )
         if self.interval_max_s < self.interval_min_s:
             raise ValueError("interval_max_s must be >= interval_min_s")
         if not 0.0 < self.jog_speed_m_s <= MAX_JOG_SPEED_M_S:
             raise ValueError(f"jog_speed_m_s must be in (0, {MAX_JOG_SPEED_M_S}]")
         if not 0.0 < self.jog_duration_s <= MAX_JOG_DURATION_S:
             raise ValueError(f"jog_duration_s must be in (0, {MAX_JOG_DURATION_S}]")
-        if self.confirm_looks < 1:
-            raise ValueError("confirm_looks must be >= 1")
 
 
 class SimulatedOperator:

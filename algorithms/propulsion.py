@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 from algorithms.actuation import lead_placement
 from algorithms.actuation_force import ActuationStrategy, ActuatorCommand
+from algorithms.settings_checks import check_fields
 
 FloatArray = NDArray[np.float64]
 
@@ -71,16 +72,45 @@ class PropulsionSettings:
     """[A] ref §6: "cap the arm speed". The actuator centre moves toward its placement no
     faster than this, so a capsule freed by rolling cannot be thrown down the lumen by a lean
     taken all at once. It starts straight above the capsule, where the station parks it."""
+    max_step_gap_s: float = 0.25
+    """Longest time between two steps counted as time in control (five 20 Hz control
+    periods, as the follower's). Beyond it AP was not stepped (a pause, a hold while
+    localization was lost) and the rest is left out: the arm speed cap and the governor's
+    rate apply to the time in control only (after a minute's pause the lean would otherwise
+    be taken in one step), and the stall timer does not count the hold as a stall."""
     strategy: ActuationStrategy = field(default_factory=ActuationStrategy)
     """The actuation method (RRMA, ±90° at 1 Hz by default [A], ref §4)."""
 
     def __post_init__(self) -> None:
-        if not self.distance_m > 0.0:
-            raise ValueError("distance_m: must be positive")
+        check_fields(
+            self,
+            positive=(
+                "distance_m",
+                "v_ref_mm_s",
+                "v_max_mm_s",
+                "v_slow_mm_s",
+                "governor_rate_deg_s",
+                "stall_time_s",
+                "max_actuator_speed_mm_s",
+                "max_step_gap_s",
+            ),
+            non_negative=("stall_speed_mm_s", "stall_lead_step_deg", "sweep_deg"),
+            finite=("lead_angle_deg", "min_lead_angle_deg", "max_lead_angle_deg"),
+        )
         if not 0.0 <= self.min_lead_angle_deg <= self.max_lead_angle_deg < 90.0:
             raise ValueError("lead angles: need 0 <= min_lead_angle_deg <= max_lead_angle_deg < 90")
-        if not self.v_ref_mm_s > 0.0 or not self.stall_time_s > 0.0:
-            raise ValueError("v_ref_mm_s and stall_time_s must be positive")
+        if not self.min_lead_angle_deg <= self.lead_angle_deg <= self.max_lead_angle_deg:
+            raise ValueError(
+                "PropulsionSettings.lead_angle_deg: expected a value in [min_lead_angle_deg, "
+                f"max_lead_angle_deg] = [{self.min_lead_angle_deg}, {self.max_lead_angle_deg}], "
+                f"got {self.lead_angle_deg!r}"
+            )
+        if not self.v_slow_mm_s < self.v_max_mm_s:
+            raise ValueError(
+                "PropulsionSettings: need v_slow_mm_s < v_max_mm_s (the governor raises the "
+                f"lean below the one and lowers it above the other), got {self.v_slow_mm_s} "
+                f"and {self.v_max_mm_s}"
+            )
 
 
 @dataclass(frozen=True)
@@ -223,19 +253,32 @@ class AutomaticPropulsion:
         p_c = np.asarray(position, dtype=float)
         if p_c.shape != (3,) or not np.all(np.isfinite(p_c)):
             raise ValueError(f"position: expected 3 finite numbers, got {position!r}")
+        if not math.isfinite(t_s):
+            raise ValueError(f"t_s: expected a finite time, got {t_s!r}")
         if self._last_t is not None and t_s < self._last_t:
             raise ValueError(f"t_s: went backward ({t_s} < {self._last_t})")
-        dt = 0.0 if self._last_t is None else t_s - self._last_t
+        h = _unit_or_none(heading, "heading")
+        v = np.zeros(3) if velocity is None else np.asarray(velocity, dtype=float)
+        if v.shape != (3,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"velocity: expected 3 finite numbers or None, got {velocity!r}")
+        if moment_dir is not None:
+            u = np.asarray(moment_dir, dtype=float)
+            if u.shape != (3,) or not np.all(np.isfinite(u)):
+                raise ValueError(
+                    f"moment_dir: expected 3 finite numbers or None, got {moment_dir!r}"
+                )
+        # Everything is checked: from here on the step changes state.
+        gap = 0.0 if self._last_t is None else t_s - self._last_t
+        held = max(0.0, gap - cfg.max_step_gap_s)
+        if held > 0.0 and self._slow_since is not None:
+            self._slow_since += held
+        dt = gap - held
         self._last_t = t_s
 
-        h = _unit_or_none(heading, "heading")
         if h is not None:
             # The localizer's axis has no sign of its own: keep the one that continues ours.
             self._forward = h if h @ self._forward >= 0.0 else -h
         travel = self.direction * self._forward
-        v = np.zeros(3) if velocity is None else np.asarray(velocity, dtype=float)
-        if v.shape != (3,) or not np.all(np.isfinite(v)):
-            raise ValueError(f"velocity: expected 3 finite numbers or None, got {velocity!r}")
         v_h = float(v @ travel)
         speed = float(np.linalg.norm(v))
 

@@ -51,6 +51,7 @@ from algorithms.constants import GRAVITY_M_S2
 from algorithms.mpc import MPCConfig, RobustMPC
 from algorithms.path import Path
 from algorithms.reference import horizon_reference
+from algorithms.settings_checks import check_fields, is_real_number
 
 FloatArray = NDArray[np.float64]
 
@@ -164,7 +165,7 @@ class FollowerSettings:
     limits: PlacementLimits = field(default_factory=PlacementLimits)
 
     def __post_init__(self) -> None:
-        for name in (
+        positive = (
             "cruise_speed_m_s",
             "decel_m_s2",
             "max_lead_m",
@@ -180,14 +181,13 @@ class FollowerSettings:
             "settle_creep_m_s",
             "settle_adaptation_per_m_s",
             "max_step_gap_s",
-        ):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise ValueError(
-                    f"FollowerSettings.{name}: expected a positive number, got {value!r}"
-                )
-        if not isinstance(self.placement_evaluations, int) or self.placement_evaluations < 5:
-            raise ValueError("FollowerSettings.placement_evaluations: expected an integer >= 5")
+        )
+        # The rectangle rule of the mean force needs 4 samples a cycle (swing_angles).
+        check_fields(
+            self,
+            positive=positive,
+            integers={"placement_evaluations": 5, "placement_samples": 4},
+        )
         bounds = self.friction_scale_bounds
         if not (
             len(bounds) == 2
@@ -251,7 +251,9 @@ class TrajectoryFollower:
         capsule_moment_Am2: float,
         settings: FollowerSettings | None = None,
     ) -> None:
-        if not (math.isfinite(s_goal) and 0.0 <= s_goal <= 1.0):
+        if isinstance(s_goal, bool) or not (
+            is_real_number(s_goal) and math.isfinite(s_goal) and 0.0 <= s_goal <= 1.0
+        ):
             raise ValueError(f"s_goal: expected a path coordinate in [0, 1], got {s_goal!r}")
         self.path = path
         self.s_goal = float(s_goal)
@@ -391,14 +393,26 @@ class TrajectoryFollower:
         actuator_center_m : ndarray, shape (3,), optional
             Where the actuator is now (the first step starts from it; default: straight
             above the capsule at the preferred distance).
+
+        Raises
+        ------
+        ValueError
+            A time that is not finite or goes backward, or a vector that is not 3 finite
+            numbers; the follower is then as it was.
         """
         cfg = self.settings
-        p = np.asarray(position_m, dtype=float)
-        v = np.asarray(velocity_m_s, dtype=float)
-        if p.shape != (3,) or not np.all(np.isfinite(p)):
-            raise ValueError(f"position_m: expected 3 finite numbers, got {position_m!r}")
-        if v.shape != (3,) or not np.all(np.isfinite(v)):
-            raise ValueError(f"velocity_m_s: expected 3 finite numbers, got {velocity_m_s!r}")
+        # Every input is checked before anything changes: a refused step leaves the
+        # reference, the clocks and the warm starts as they were.
+        if not (is_real_number(t_s) and math.isfinite(t_s)):
+            raise ValueError(f"t_s: expected a finite time, got {t_s!r}")
+        p = _checked_vector(position_m, "position_m")
+        v = _checked_vector(velocity_m_s, "velocity_m_s")
+        if heading is not None:
+            _checked_vector(heading, "heading")
+        if moment_dir is not None:
+            _checked_vector(moment_dir, "moment_dir")
+        if actuator_center_m is not None:
+            _checked_vector(actuator_center_m, "actuator_center_m")
         if self._last_t is not None and t_s < self._last_t:
             raise ValueError(f"t_s: went backward ({t_s} < {self._last_t})")
         gap = 0.0 if self._last_t is None else t_s - self._last_t
@@ -525,3 +539,14 @@ __all__ = [
     "TrajectoryFollower",
     "mpc_config_for",
 ]
+
+
+def _checked_vector(value: object, name: str) -> FloatArray:
+    """``value`` as a (3,) float array; ValueError naming ``name`` unless 3 finite numbers."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        arr = np.full(1, np.nan)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: expected 3 finite numbers, got {value!r}")
+    return arr

@@ -8,7 +8,7 @@ import magpylib as magpy
 import numpy as np
 import pytest
 
-from algorithms import magnetics
+from algorithms import actuation_force, magnetics
 from algorithms.actuation import actuator_spin_axis, field_rotation_axis
 from algorithms.actuation_force import (
     ActuationStrategy,
@@ -193,6 +193,42 @@ def test_placement_respects_the_bounds_and_reports_unreachable_forces() -> None:
     )
     assert low.command.center_m[2] >= 0.2 - 1e-5
     assert limits.min_distance_m - 1e-12 <= low.distance_m <= limits.max_distance_m + 1e-12
+
+
+def test_a_warm_start_on_the_far_side_of_the_vertical_still_reaches_the_force() -> None:
+    # The follower warm-starts every placement from the last one. Here the last wish leaned
+    # the other way (-5 mN): from there scipy's trust region shrank on its way across the
+    # vertical and stopped (xtol) 4 mN short of a force the cold guess reaches exactly.
+    strategy = ActuationStrategy("RRMA")
+    p_c = np.array([0.0, 0.0, 0.09])
+    wanted = np.array([20e-3, -4e-3, 0.0])
+    last = np.array([0.15, -0.1335762211, -1.8352953e-12])  # the -5 mN solution
+    calls = {"n": 0}
+    real = actuation_force.least_squares
+
+    def counting(*args: object, **kwargs: object) -> object:
+        calls["n"] += 1
+        return real(*args, **kwargs)
+
+    warm = place_actuator_for_force(
+        p_c, X, wanted, strategy, M_A, M_C, vertical_free=True, initial=last
+    )
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(actuation_force, "least_squares", counting)
+        cold = place_actuator_for_force(p_c, X, wanted, strategy, M_A, M_C, vertical_free=True)
+    assert warm.converged and warm.residual_N < 1e-9
+    assert warm.unknowns == pytest.approx(cold.unknowns, abs=1e-6)
+    # A cold solve that converged is not solved again.
+    assert calls["n"] == 1
+    # The retry shares the call's budget: with none left there is no second solve.
+    calls["n"] = 0
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(actuation_force, "least_squares", counting)
+        capped = place_actuator_for_force(
+            p_c, X, wanted, strategy, M_A, M_C, vertical_free=True, initial=last,
+            max_evaluations=3,
+        )  # fmt: skip
+    assert calls["n"] == 1 and not capped.converged
 
 
 def test_rrma_command_rocks_about_the_centre_moment() -> None:

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
+from itertools import pairwise
 from typing import Any
 
 import numpy as np
@@ -27,6 +29,7 @@ from server.evaluation.navigation import run_examination, visit_order
 from simulators.environments import Scenario, parse_scenario
 
 M_A, M_C = 67.7, 0.96
+UP = np.array([0.0, 0.0, 1.0])
 
 
 def _estimate(t: float, p: np.ndarray, v: np.ndarray | None = None) -> Estimate:
@@ -438,3 +441,162 @@ def test_a_pause_does_not_count_toward_the_visit_timeout_nor_its_speed() -> None
     [timed_out] = nav2.results
     assert timed_out.reason == "timeout"
     assert limit <= timed_out.ended_t_s - 20.0 < limit + 5.0
+
+
+def test_backward_ap_in_a_second_withdrawal_sets_off_from_where_the_capsule_is() -> None:
+    nav = _inserted_navigator()
+    path = nav.generate_path()
+    nav.set_goals([0.3, 0.7])
+    first = path.point(0.3)
+    nav.start_withdrawal(20.0, "backward-ap", [0])
+    nav.step(20.0, _estimate(20.0, first), first + 0.15 * UP)  # at the goal: reached
+    assert nav.phase is NavigatorPhase.COMPLETE and nav.results[0].reached
+    # Again, to the deeper goal, from the capsule at s = 0.3. Before, "where the capsule is"
+    # was the end of the insertion (the results list starts empty), so the goal looked
+    # shallower, and the actuator leant away from it.
+    nav.start_withdrawal(21.0, "backward-ap", [1])
+    t = 21.0
+    for _ in range(40):  # 2 s at 20 Hz
+        step = nav.step(t, _estimate(t, first), first + 0.15 * UP)
+        t += 0.05
+    assert step.command is not None
+    toward_goal = path.point(0.7) - first
+    lean = step.command.center_m - first
+    assert float(lean @ toward_goal) > 0.0, lean
+
+
+def _tracked_at(t: float, p: np.ndarray, **broken: Any) -> Estimate:
+    return Estimate(**{**_estimate(t, p).__dict__, **broken})
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("position_m", np.array([0.0, math.nan, 0.09])),
+        ("velocity_m_s", np.array([math.inf, 0.0, 0.0])),
+        ("moment_dir", np.array([math.nan, 0.0, 1.0])),
+        ("heading", np.array([1.0, math.nan, 0.0])),
+    ],
+)
+def test_a_tracked_estimate_that_is_not_finite_is_refused_and_changes_nothing(
+    field: str, value: np.ndarray
+) -> None:
+    nav = _inserted_navigator()
+    nav.generate_path()
+    nav.set_goals([0.5])
+    nav.start_withdrawal(20.0, "tf")
+    p = np.array([0.04, 0.0, 0.09])
+    nav.step(20.0, _estimate(20.0, p), p + 0.15 * UP)
+    before = nav.snapshot()
+    with pytest.raises(NavigationError, match=f"estimate.{field}"):
+        nav.step(20.05, _tracked_at(20.05, p, **{field: value}), p + 0.15 * UP)
+    assert nav.snapshot() == before
+    # Before, the NaN position was kept as the visit's last one and abort itself failed on it.
+    nav.abort(20.1)
+    (result,) = nav.results
+    assert result.reason == "aborted"
+    assert np.array_equal(result.final_position_m, p)  # the last good estimate
+
+
+def test_a_bad_insertion_step_is_refused_before_it_is_recorded() -> None:
+    nav = Navigator([1.0, 0.0, 0.0])
+    nav.start_insertion(0.0)
+    p = np.array([0.0, 0.0, 0.09])
+    nav.step(0.0, _estimate(0.0, p))
+    for t, estimate, center, named in (
+        (0.05, _tracked_at(0.05, p, velocity_m_s=np.array([math.nan, 0.0, 0.0])), None, "velocity"),
+        (math.nan, _estimate(0.05, p), None, "t_s"),
+        (0.05, _estimate(0.05, p), np.array([0.0, 0.0]), "actuator_center_m"),
+    ):
+        with pytest.raises(NavigationError, match=named):
+            nav.step(t, estimate, center)
+    # Nothing was recorded from the refused steps: one sample, the path still to be made.
+    assert nav.insertion_samples()[0].size == 1
+    assert nav.step(0.1, _estimate(0.1, p)).mode == "ap"
+
+
+def test_goal_and_visit_inputs_are_checked_by_kind() -> None:
+    nav = _inserted_navigator()
+    nav.generate_path()
+    nav.set_goals(np.array([0.25, 0.75]))  # type: ignore[arg-type]  # numpy's are numbers
+    nav.set_goals([np.float32(0.5), 1])  # type: ignore[list-item]
+    with pytest.raises(NavigationError, match=r"goals_s\[0\]"):
+        nav.set_goals([True])
+    with pytest.raises(NavigationError, match="visits: expected goal indices"):
+        nav.start_withdrawal(20.0, "tf", [0.9, 1.6])  # type: ignore[list-item]  # was [0, 1]
+    with pytest.raises(NavigationError, match="visits: expected goal indices"):
+        nav.start_withdrawal(20.0, "tf", ["x"])  # type: ignore[list-item]
+    nav.start_withdrawal(20.0, "tf", [np.int64(1), 0])  # type: ignore[list-item]
+    assert nav.visits == (1, 0)
+
+
+def test_after_a_hold_the_shaft_turns_no_more_than_one_steps_worth() -> None:
+    nav = Navigator([1.0, 0.0, 0.0])
+    nav.start_insertion(0.0)
+    p = np.array([0.0, 0.0, 0.09])
+    t = 0.0
+    for _ in range(20):
+        step = nav.step(t, _estimate(t, p))
+        t += 0.05
+    assert step.command is not None
+    before = step.command.spin_axis
+    for _ in range(600):  # 30 s without an estimate: the Navigator holds
+        assert nav.step(t, None).command is None
+        t += 0.05
+    turned = Estimate(**{**_estimate(t, p).__dict__, "heading": np.array([0.0, 1.0, 0.0])})
+    after = nav.step(t, turned).command
+    assert after is not None
+    angle = math.acos(min(1.0, abs(float(before @ after.spin_axis))))
+    cfg = nav.config
+    assert angle <= cfg.max_shaft_rate_rad_s * cfg.max_step_gap_s + 1e-9, math.degrees(angle)
+
+
+def test_teleop_keeps_the_moment_sign_when_the_estimate_is_near_a_right_angle() -> None:
+    # Under RRMA the capsule's moment lags the rocking field; near the swing's ends the
+    # estimate sits about 90° from the field. Without the last sign as a hint, each step
+    # chose afresh and flipped the swing centre (the magnet) by π, step after step.
+    nav = _inserted_navigator()
+    nav.generate_path()
+    nav.set_goals([0.5])
+    nav.start_withdrawal(20.0, "teleop")
+    p = np.array([0.05, 0.0, 0.09])
+    axis = np.array([1.0, 0.0, 0.0])
+    center = p + np.array([0.0, 0.0, 0.15])
+    moment = np.array([0.0, 0.0, 1.0])
+
+    def field_at_capsule(command: Any) -> np.ndarray:
+        """The dipole field direction the command makes at the capsule, ⟂ the axis."""
+        r = (p - command.center_m) / np.linalg.norm(p - command.center_m)
+        m_a = command.moment_dir
+        b = 3.0 * (m_a @ r) * r - m_a
+        b_perp = b - (b @ axis) * axis
+        return b_perp / np.linalg.norm(b_perp)
+
+    def step(t: float, moment: np.ndarray) -> Any:
+        if round(t * 100) % 25 == 0:  # the jog renewed every 0.25 s, as the API asks
+            assert nav.submit_jog(JogCommand("up", 0.001, 0.5, t))
+        result = nav.step(t, dataclasses.replace(_estimate(t, p), moment_dir=moment), center)
+        assert result.mode == "teleop" and result.command is not None
+        return result.command
+
+    nav.step(20.0, _estimate(20.0, p))  # the visit begins
+    # First the shaft turns (rate-limited) to the one that rolls the capsule, with an
+    # estimate that follows the field.
+    t = 20.0
+    for _ in range(400):
+        command = step(t, moment)
+        center, moment = command.center_m, field_at_capsule(command)
+        t = round(t + 0.02, 2)
+    # Then the estimate is 100° from the field: a little more than a right angle.
+    fields = []
+    for _ in range(25):
+        command = step(t, moment)
+        center = command.center_m
+        b_perp = field_at_capsule(command)
+        fields.append(b_perp)
+        turn = math.radians(100.0)
+        moment = math.cos(turn) * b_perp + math.sin(turn) * np.cross(axis, b_perp)
+        t = round(t + 0.01, 2)
+    # The rocking turns the field a few degrees per 10 ms step; a flip turns it by π.
+    turns = [math.degrees(math.acos(np.clip(a @ b, -1, 1))) for a, b in pairwise(fields)]
+    assert max(turns) < 30.0

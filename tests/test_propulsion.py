@@ -163,3 +163,47 @@ def test_the_actuator_never_moves_faster_than_the_arm_speed_cap() -> None:
     assert speeds.max() <= 1e-3 * ap.settings.max_actuator_speed_mm_s * (1 + 1e-9)
     # It did have to hold back: the full lean is 75 mm ahead, more than 4 s at the cap.
     assert speeds.max() == pytest.approx(1e-3 * ap.settings.max_actuator_speed_mm_s, rel=1e-6)
+
+
+def test_a_pause_is_left_out_of_the_speed_cap_the_governor_and_the_stall_timer() -> None:
+    ap = AutomaticPropulsion(X)
+    cfg = ap.settings
+    p = np.array([0.0, 0.0, 0.08])
+    t = 0.0
+    for _ in range(int(RATE_HZ)):  # 1 s held still, short of a stall (2 s)
+        last = ap.step(t, p, None, X, np.zeros(3))
+        t += 1.0 / RATE_HZ
+    t += 30.0 - 1.0 / RATE_HZ  # not stepped for 30 s (a pause, or a hold while lost)
+    after = ap.step(t, p, None, X, np.zeros(3))
+    # Before: the whole lean (75 mm ahead) at once, and a stall step (+10°) for the pause.
+    moved = float(np.linalg.norm(after.command.center_m - last.command.center_m))
+    assert moved <= 1e-3 * cfg.max_actuator_speed_mm_s * cfg.max_step_gap_s + 1e-12, moved
+    raised = math.degrees(after.lead_angle_rad - last.lead_angle_rad)
+    assert raised <= cfg.governor_rate_deg_s * cfg.max_step_gap_s + 1e-9, raised
+    assert after.state == "propel"
+
+
+@pytest.mark.parametrize(
+    ("t", "velocity", "moment", "name"),
+    [
+        (math.nan, np.zeros(3), None, "t_s"),
+        (0.04, np.array([math.nan, 0.0, 0.0]), None, "velocity"),
+        (0.04, np.zeros(3), np.array([0.0, math.inf, 1.0]), "moment_dir"),
+    ],
+)
+def test_a_refused_step_changes_nothing(
+    t: float, velocity: np.ndarray, moment: np.ndarray | None, name: str
+) -> None:
+    p = np.array([0.0, 0.0, 0.08])
+    refused, clean = AutomaticPropulsion(X), AutomaticPropulsion(X)
+    for ap in (refused, clean):
+        ap.step(0.0, p, None, X, np.zeros(3))
+    with pytest.raises(ValueError, match=name):
+        refused.step(t, p, moment, -X, velocity)
+    # The same next step as an AP that never saw the bad one (before, a NaN time left its
+    # clock NaN and every later step failed; a bad velocity had already turned it round).
+    a = refused.step(0.08, p, None, X, np.zeros(3))
+    b = clean.step(0.08, p, None, X, np.zeros(3))
+    np.testing.assert_array_equal(a.command.center_m, b.command.center_m)
+    np.testing.assert_array_equal(a.travel_dir, b.travel_dir)
+    assert a.lead_angle_rad == b.lead_angle_rad

@@ -195,3 +195,41 @@ def test_a_hold_while_settling_does_not_time_the_settling_out() -> None:
     # The settle timeout still runs in control: it ends the visit a timeout after arrival.
     t_end, _ = _run(follower, t + 2 * timeout + 0.02, timeout, 0.058, 0.0)
     assert follower.step(t_end + 0.02, p, np.zeros(3), np.array([1.0, 0, 0]), None).done
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("t_s", float("nan")),
+        ("t_s", float("inf")),
+        ("moment_dir", np.array([np.nan, 0.0, 1.0])),
+        ("heading", np.array([1.0, np.inf, 0.0])),
+        ("actuator_center_m", np.array([0.0, 0.0])),
+        ("velocity_m_s", np.array([0.0, np.nan, 0.0])),
+    ],
+)
+def test_a_refused_step_changes_nothing(field: str, value: Any) -> None:
+    # A NaN time once advanced the reference to NaN, and every later step failed on it.
+    follower = _follower()
+    t, _ = _run(follower, 0.0, 0.3, -0.05, 0.004)
+    before = (follower.s_reference, follower.friction_scale)
+    good: dict[str, Any] = {
+        "t_s": t + 0.02,
+        "position_m": np.array([-0.0488, 0.0, 0.085]),
+        "velocity_m_s": np.array([0.004, 0.0, 0.0]),
+        "heading": np.array([1.0, 0.0, 0.0]),
+        "moment_dir": None,
+    }
+    with pytest.raises(ValueError, match=field):
+        follower.step(**{**good, field: value})
+    assert (follower.s_reference, follower.friction_scale) == before
+    step = follower.step(**good)
+    assert np.all(np.isfinite(step.command.center_m)) and step.s_reference is not None
+
+
+def test_a_goal_that_is_not_a_path_coordinate_is_refused() -> None:
+    path = path_from_points([[-0.06, 0.0, 0.085], [0.0, 0.0, 0.085], [0.06, 0.0, 0.085]])
+    mpc = RobustMPC(mpc_config_for(DMA))
+    for goal in (True, float("nan"), 1.5, "0.5"):
+        with pytest.raises(ValueError, match="s_goal"):
+            TrajectoryFollower(path, goal, DMA, mpc, M_A, M_C)  # type: ignore[arg-type]
