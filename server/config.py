@@ -15,7 +15,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # NaN compares false with every limit, so a NaN patient plane would switch its check off
+    # silently; an infinite age or force limit is no limit. Neither is a configuration.
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class SimulationConfig(_Strict):
@@ -185,9 +187,10 @@ class SafetyConfig(_Strict):
     max_accel_m_s2: float = Field(default=0.5, gt=0.0, le=2.0)
     max_axis_rate_rad_s: float = Field(default=0.5, gt=0.0, le=1.0)
     """How fast the actuator's shaft may turn (the UR5's own cap here is 1 rad/s)."""
-    arm_reach_m: float | None = None
+    arm_reach_m: float | None = Field(default=None, gt=0.0)
     """Flange distance from the base origin: None takes the arm's (UR5 0.85 m)."""
-    arm_min_reach_m: float | None = None
+    arm_min_reach_m: float | None = Field(default=None, ge=0.0)
+    """Closest flange distance from the base origin: None takes the arm's."""
     frame_age_s: float = Field(default=0.15, gt=0.0)
     """Newest magnetometer frame older than this: safe stop (sensor loss)."""
     localization_loss_s: float = Field(default=1.0, gt=0.0)
@@ -213,6 +216,13 @@ class SafetyConfig(_Strict):
     jog_deadman_s: float = Field(default=0.3, gt=0.0, le=2.0)
     """A jog not renewed within this long stops (the API asks clients to resend every
     0.25 s)."""
+
+    @model_validator(mode="after")
+    def _reach_in_order(self) -> SafetyConfig:
+        low, high = self.arm_min_reach_m, self.arm_reach_m
+        if low is not None and high is not None and low >= high:
+            raise ValueError(f"arm_min_reach_m ({low}) must be below arm_reach_m ({high})")
+        return self
 
     @model_validator(mode="after")
     def _stall_limits_in_order(self) -> SafetyConfig:

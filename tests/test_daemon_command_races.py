@@ -5,6 +5,7 @@ not go through once a fault has latched meanwhile."""
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import os
 import signal
 from collections.abc import AsyncIterator
@@ -141,6 +142,33 @@ async def test_a_navigator_step_that_never_answers_is_a_fault(tmp_path: Path) ->
         reply = await asyncio.wait_for(act(client, "acknowledge"), 20.0)
         assert reply.status_code == 200, reply.text
         assert station.compute.alive
+
+
+@pytest.mark.asyncio
+async def test_a_navigator_step_that_fails_is_a_fault(tmp_path: Path) -> None:
+    async with inserting(tmp_path) as (_client, station):
+        good = station._usable_estimate
+
+        def broken_localizer() -> Any:
+            # A pose claimed as tracked, but NaN: the Navigator refuses the step.
+            estimate = good()
+            if estimate is None:
+                return None
+            return dataclasses.replace(estimate, position_m=np.full(3, np.nan))
+
+        station._usable_estimate = broken_localizer  # type: ignore[method-assign]
+        # Before: the control loop logged the failure and tried again every period, the arm
+        # holding its last goal and the motor rocking the magnet there, with no fault.
+        await until(lambda: station.safe_stops_completed > 0, 5.0, "the safe stop")
+        latch = station.workflow.latch
+        assert latch is not None and latch.kind == "fault", latch
+        assert "control step failed" in latch.reason and "estimate.position_m" in latch.reason
+        assert station.stopped and station.arm_goal is None and station.motor_pending is None
+        world = station.devices.sim.world  # type: ignore[union-attr]
+        assert world.motor.mode == "stopped"
+        assert world.arm.target_position_base is None
+        nav = station.workflow.navigator
+        assert nav is not None and nav.paused  # acknowledging will not set it going
 
 
 @pytest.mark.asyncio

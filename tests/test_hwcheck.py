@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
 
 from server.cli import main
 from server.config import ConfigError, load_config, parse_config
+from server.daemon.station import Station
+from tests.daemon.harness import config
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -60,11 +63,26 @@ def test_the_example_hardware_config_is_valid() -> None:
         ({"simulation": {"pace": 0}}, "pace"),
         ({"magnetometers": {"implementation": "spi"}}, "magnetometers"),
         ({"extra": {}}, "extra"),
+        # NaN compares false with every limit: a NaN plane would switch its check off.
+        ({"safety": {"patient_plane_z_m": math.nan}}, "safety.patient_plane_z_m"),
+        ({"safety": {"frame_age_s": math.inf}}, "safety.frame_age_s"),
+        ({"safety": {"max_force_N": math.inf}}, "safety.max_force_N"),
+        ({"safety": {"arm_reach_m": -1.0}}, "safety.arm_reach_m"),
+        ({"safety": {"arm_min_reach_m": 0.9, "arm_reach_m": 0.8}}, "arm_min_reach_m"),
+        ({"simulation": {"pace": math.inf}}, "simulation.pace"),
+        ({"geometry": {"base_position_m": [math.nan, 0.0, 0.0]}}, "geometry.base_position_m"),
     ],
 )
 def test_bad_configs_name_the_key(data: dict[str, object], where: str) -> None:
     with pytest.raises(ConfigError, match=where):
         parse_config(data, "station.toml")
+
+
+def test_a_closest_reach_beyond_the_arms_reach_is_refused(tmp_path: Path) -> None:
+    # Only one end given: the config cannot judge it; the station does, with the arm's own
+    # reach (the simulated UR5's 0.85 m), when the station is built, before it starts.
+    with pytest.raises(ValueError, match="arm_min_reach_m must be below arm_reach_m"):
+        Station(config(tmp_path, safety={"arm_min_reach_m": 0.9}))
 
 
 def test_mixing_simulated_and_real_devices_is_refused(

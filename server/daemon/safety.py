@@ -83,6 +83,14 @@ class Limits:
     actuator_moment_Am2: float
     capsule_moment_Am2: float
 
+    def __post_init__(self) -> None:
+        # The config checks each number; only here do its reach meet the arm's own.
+        if not 0.0 <= self.arm_min_reach_m < self.arm_reach_m:
+            raise ValueError(
+                f"safety: the arm's reach {self.arm_min_reach_m}-{self.arm_reach_m} m is "
+                "empty (arm_min_reach_m must be below arm_reach_m)"
+            )
+
 
 class StallLedger:
     """When the event loop was away: the gaps between watchdog ticks beyond their period.

@@ -172,8 +172,12 @@ class Station:
             patient_plane_z_m=safety.patient_plane_z_m
             if safety.patient_plane_z_m is not None
             else plane,
-            arm_reach_m=safety.arm_reach_m or arm_params.reach_m,
-            arm_min_reach_m=safety.arm_min_reach_m or arm_params.min_reach_m,
+            arm_reach_m=safety.arm_reach_m
+            if safety.arm_reach_m is not None
+            else arm_params.reach_m,
+            arm_min_reach_m=safety.arm_min_reach_m
+            if safety.arm_min_reach_m is not None
+            else arm_params.min_reach_m,
             actuator_moment_Am2=actuator_moment,
             capsule_moment_Am2=capsule_moment,
         )
@@ -655,6 +659,7 @@ class Station:
             if self.workflow.latch is not None or self.workflow.navigator is not nav:
                 return
             epoch = self.command_epoch
+            refused: str | None = None
             try:
                 async with asyncio.timeout(_STEP_DEADLINE_S):
                     step = await nav.step_async(now, estimate, center)
@@ -664,8 +669,16 @@ class Station:
                 # Nothing else would notice: the loop's deadline is counted when a tick ends,
                 # and this one does not; pause and abort wait for this lock meanwhile.
                 hung = True
+            except Exception as error:  # noqa: BLE001 - whatever it is, the step is gone
+                # Logged and retried by the loop, a failing step would leave the arm at its
+                # last goal and the motor rocking the magnet there, pulling the capsule on.
+                hung = False
+                refused = f"{type(error).__name__}: {error}"
             else:
                 hung = False
+        if refused is not None:
+            await self.safe_stop("fault", f"navigator: a control step failed: {refused}")
+            return
         if hung:
             # The worker is killed and reported dead: _worker_died safe-stops with the reason.
             self.compute.abandon(
