@@ -75,9 +75,11 @@ re-simulated from the measured state with the NLP's own implicit step, so the st
 satisfies the dynamics exactly. That matters: after a push changed the velocity, the last
 plan's states violate the dynamics and the Gauss–Newton SQP then failed or took seconds.
 The forces are *held* (``warm_start="hold"``), not shifted a stage (``"shift"``, also
-available): the reference restarts at the capsule every step, so the last plan, translated
-with the capsule, is closer to the new optimum than the plan one stage on. Measured on the
-bench below: hold 2.0 ms median / 2 iterations, shift 2.6 ms / 3 (ipopt: 3.6 vs 4.1 ms).
+available). On the bench below the reference restarts at the capsule's projection every
+solve, so the last plan, translated with the capsule, is closer to the new optimum than the
+plan one stage on: hold 2.0 ms median / 2 iterations, shift 2.6 ms / 3 (ipopt: 3.6 vs
+4.1 ms). The follower's reference runs on by its own profile instead
+(:mod:`algorithms.trajectory_following`); there the choice was not measured apart.
 A cold start (after :meth:`RobustMPC.reset` or a failure) holds the previous force, its
 states simulated the same way. Against it, on the same 300 states of the bench: the SQP
 needs 2 iterations either way, but its QPs start from the last active set, 2.0 ms warm vs

@@ -523,6 +523,10 @@ class Navigator:
     def abort(self, t_s: float) -> None:
         """Stop what runs: insertion → PATH (or IDLE with too few samples); withdrawal → GOALS."""
         if self._phase is NavigatorPhase.INSERTION:
+            # As finish_insertion: the capsule's forward is where the AP was going (a stop
+            # short of the end is still an insertion the path is made from).
+            if self._propulsion is not None:
+                self._forward_axis = self._propulsion.travel_axis
             enough = len(self._samples_t) >= _MIN_PATH_SAMPLES
             self._phase = NavigatorPhase.PATH if enough else NavigatorPhase.IDLE
             if self._phase is NavigatorPhase.IDLE:

@@ -600,3 +600,23 @@ def test_teleop_keeps_the_moment_sign_when_the_estimate_is_near_a_right_angle() 
     # The rocking turns the field a few degrees per 10 ms step; a flip turns it by π.
     turns = [math.degrees(math.acos(np.clip(a @ b, -1, 1))) for a, b in pairwise(fields)]
     assert max(turns) < 30.0
+
+
+def test_an_insertion_stopped_short_keeps_the_direction_it_travelled() -> None:
+    # The AP follows the estimated axis; a stop (abort) before the end must leave the
+    # navigator's forward where the capsule went, as finishing does, not the entry's guess.
+    heading = np.array([0.6, 0.8, 0.0])
+    snapshots = []
+    for end in ("finish_insertion", "abort"):
+        nav = Navigator([1.0, 0.0, 0.0])
+        nav.start_insertion(0.0)
+        for k in range(200):
+            t = 0.05 * k
+            p = np.array([-0.05, 0.0, 0.09]) + 0.005 * t * heading
+            est = dataclasses.replace(_estimate(t, p, 0.005 * heading), heading=heading)
+            nav.step(t, est)
+        getattr(nav, end)(10.0)
+        assert nav.phase is NavigatorPhase.PATH
+        snapshots.append(nav.snapshot()["forward_axis"])
+    assert snapshots[1] == pytest.approx(snapshots[0], abs=1e-12)
+    assert snapshots[1] == pytest.approx(list(heading), abs=1e-9)
