@@ -16,9 +16,18 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
+from websockets.asyncio.client import connect
 
 from server.daemon.station import Station
-from tests.daemon.harness import act, config, loop_gaps, running, start_inserting, until
+from tests.daemon.harness import (
+    act,
+    config,
+    loop_gaps,
+    running,
+    served,
+    start_inserting,
+    until,
+)
 
 
 @asynccontextmanager
@@ -99,6 +108,33 @@ async def test_a_stop_during_a_control_step_stands(tmp_path: Path, action: str) 
 
 
 @pytest.mark.asyncio
+@pytest.mark.parametrize("action", ["abort", "pause"])
+async def test_a_stop_sent_over_the_websocket_stands_when_the_client_then_goes(
+    tmp_path: Path, action: str
+) -> None:
+    # The line of a client's messages was cancelled on disconnect, the one running included:
+    # an abort waiting for the control step's lock was cut off before the Navigator heard
+    # it, and the next step set the insertion going again.
+    async with served(config(tmp_path)) as (address, station):
+        async with httpx.AsyncClient(base_url=f"http://{address}") as client:
+            await start_inserting(client, station)
+        held = HeldStep(station)
+        await asyncio.wait_for(held.entered.wait(), 5.0)
+        async with connect(f"ws://{address}/ws?token=capnav-operator") as ws:
+            await ws.send(f'{{"type": "action", "action": "{action}", "id": 1}}')
+            await asyncio.sleep(0.1)  # the action has stopped the devices, waits for the lock
+        await asyncio.sleep(0.2)  # the client is gone
+        held.release.set()
+        nav = station.workflow.navigator
+        assert nav is not None
+        await until(
+            lambda: station.workflow.state != "insertion" or nav.paused, 5.0, f"the {action}"
+        )
+        await asyncio.sleep(0.3)  # several control periods: nothing sets it going again
+        assert station.stopped and station.arm_goal is None and station.motor_pending is None
+
+
+@pytest.mark.asyncio
 async def test_a_resume_that_waited_for_a_step_is_refused_once_a_fault_latched(
     tmp_path: Path,
 ) -> None:
@@ -169,6 +205,51 @@ async def test_a_navigator_step_that_fails_is_a_fault(tmp_path: Path) -> None:
         assert world.arm.target_position_base is None
         nav = station.workflow.navigator
         assert nav is not None and nav.paused  # acknowledging will not set it going
+
+
+@pytest.mark.asyncio
+async def test_a_navigator_command_with_a_nan_is_a_fault(tmp_path: Path) -> None:
+    async with inserting(tmp_path) as (_client, station):
+        nav = station.workflow.navigator
+        assert nav is not None
+        original = nav.step_async
+
+        async def nan_motor(*args: Any, **kwargs: Any) -> Any:
+            step = await original(*args, **kwargs)
+            if step.command is None:
+                return step
+            command = dataclasses.replace(step.command, motor_target=float("nan"))
+            return dataclasses.replace(step, command=command)
+
+        nav.step_async = nan_motor  # type: ignore[method-assign]
+        # Before: the motor loop refused the NaN every tick (logged), the arm went on along
+        # the Navigator's commands and the magnet stayed where it was, with no fault.
+        await until(lambda: station.safe_stops_completed > 0, 5.0, "the safe stop")
+        latch = station.workflow.latch
+        assert latch is not None and latch.kind == "fault", latch
+        assert "non-finite motor_target" in latch.reason
+        world = station.devices.sim.world  # type: ignore[union-attr]
+        assert world.motor.mode == "stopped" and world.arm.target_position_base is None
+
+
+@pytest.mark.asyncio
+async def test_a_motor_command_that_fails_is_a_fault(tmp_path: Path) -> None:
+    async with inserting(tmp_path) as (_client, station):
+        rotator = station.devices.rotator
+
+        async def refused(*args: Any) -> None:
+            raise RuntimeError("the driver could not encode the command")
+
+        rotator.command_position = refused  # type: ignore[method-assign,assignment]
+        rotator.command_speed = refused  # type: ignore[method-assign,assignment]
+        await until(lambda: station.safe_stops_completed > 0, 5.0, "the safe stop")
+        latch = station.workflow.latch
+        assert latch is not None and latch.kind == "fault", latch
+        assert latch.reason == (
+            "motor: a command failed: RuntimeError: the driver could not encode the command"
+        )
+        world = station.devices.sim.world  # type: ignore[union-attr]
+        assert world.arm.target_position_base is None
 
 
 @pytest.mark.asyncio

@@ -19,7 +19,7 @@ from server.daemon.recorder import Recorder, read_metadata, read_recording
 from server.daemon.storage import Storage
 from server.daemon.telemetry import ClientQueue, TelemetryHub
 from simulators.clock import SimClock
-from tests.daemon.harness import OPERATOR, act, config, running, until
+from tests.daemon.harness import OPERATOR, act, config, running, start_inserting, until
 
 
 @pytest.mark.asyncio
@@ -235,3 +235,49 @@ async def test_a_step_failing_every_tick_is_logged_once_then_counted(
         "robot loop: step failed: arm unreachable (299 more failures since the last line)",
         "robot loop: steps succeed again (9 unlogged failures)",
     ], lines
+
+
+@pytest.mark.asyncio
+async def test_a_graceful_stop_mid_insertion_keeps_the_whole_recorded_insertion(
+    tmp_path: Path,
+) -> None:
+    # The insertion is stored every 2 s as it grows; the stop (SIGTERM, the lifespan's end)
+    # closed the worker without storing the rest, and the restart resumed a shorter one.
+    cfg = config(tmp_path)
+    async with running(cfg) as (client, station):
+        await client.post("/api/lease", headers=OPERATOR)
+        assert (await act(client, "calibrate")).status_code == 200
+        assert (await act(client, "start_insertion")).status_code == 200
+        nav = station.workflow.navigator
+        assert nav is not None
+        await until(lambda: len(nav.insertion_samples()[0]) >= 30, 20.0, "3 s of insertion")
+        saved = station._saved_at
+        await until(lambda: station._saved_at != saved, 5.0, "a periodic save")
+        t0 = station.clock.now()
+        await until(lambda: station.clock.now() - t0 > 1.0, 5.0, "a second unsaved")
+        recorded = len(nav.insertion_samples()[0])
+    async with running(cfg) as (client, station):
+        reply = await client.get("/api/insertion", headers=OPERATOR)
+        assert reply.status_code == 200, reply.text
+        assert len(reply.json()["t_s"]) >= recorded
+
+
+@pytest.mark.asyncio
+async def test_a_recorder_that_dies_on_any_error_stops_the_station(tmp_path: Path) -> None:
+    # The writer caught only OSError and ValueError: anything else (here a message the
+    # encoder cannot write) ended its thread with `failed` unset, and the station went on
+    # moving with nothing recorded.
+    async with running(config(tmp_path)) as (client, station):
+        await start_inserting(client, station)
+        recorder = station.recorder
+        assert recorder is not None
+        station.record("/workflow/event", {"unencodable": {1, 2}})
+        await until(lambda: station.workflow.latch is not None, 5.0, "the safe stop")
+        latch = station.workflow.latch
+        assert latch is not None and latch.kind == "fault"
+        assert latch.reason.startswith("recording failed") and "TypeError" in latch.reason
+        assert recorder.failed is not None and not recorder._thread.is_alive()
+        world = station.devices.sim.world  # type: ignore[union-attr]
+        assert world.motor.mode == "stopped" and world.arm.target_position_base is None
+        # What was written before stays readable.
+        assert len(list(read_recording(recorder.path))) > 0

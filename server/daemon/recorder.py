@@ -315,9 +315,15 @@ class Recorder:
                 if pending >= 2000:
                     self._writer.flush()
                     pending = 0
-        except (OSError, ValueError) as error:
-            self.failed = str(error)
-            log.error("recorder %s: %s", self.path, error)
+        except Exception as error:  # noqa: BLE001 - whatever ends the writer ends the record
+            # Any error, not only the disk's: a thread that died with ``failed`` unset left
+            # the station moving with nothing recorded and its queue growing without end.
+            self.failed = f"{type(error).__name__}: {error}"
+            log.error("recorder %s: %s", self.path, self.failed)
+            with contextlib.suppress(Exception):
+                self._writer.finish()  # what was written stays readable, with its index
+            with contextlib.suppress(OSError):
+                self._stream.close()
             self._flushed.set()
 
     def _add(self, item: _Item) -> None:

@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from algorithms.actuation_force import ActuatorCommand
 from algorithms.calibration import ActuatorRegistration, BackgroundResult, capture_background
 from algorithms.localization import ArrayModel, Estimate
 from algorithms.localization.report_history import ActuatorReportHistory
@@ -374,6 +375,10 @@ class Station:
         for pending in list(self._stop_tasks):
             with contextlib.suppress(asyncio.CancelledError):
                 await pending
+        # The Navigator in the worker holds what was recorded since the last periodic save
+        # (2 s of an insertion): stored before the worker goes, or a restart resumes a
+        # shorter insertion and makes its path from that.
+        await self._save_async()
         await self.compute.close()
         for _, device in self._device_items():
             await device.disconnect()
@@ -700,6 +705,12 @@ class Station:
         if command is None or self.workflow.latch is not None or self.command_epoch != epoch:
             # An abort, pause or stop came while this step was computing: it stands.
             return
+        broken = _non_finite_part(command)
+        if broken is not None:
+            # A broken peer, not a pose to refuse and hold at: a hold leaves the motor on its
+            # last command, and the motor's own check would only refuse it, tick after tick.
+            await self.safe_stop("fault", f"navigator: a command with a non-finite {broken}")
+            return
         reference = self.arm_state.tcp_rotation_base if self.arm_state is not None else None
         command = self.mapping.served(command, reference)
         try:
@@ -859,10 +870,20 @@ class Station:
         if pending is None or self.stopped or self.workflow.latch is not None:
             return
         self.motor_pending = None
-        if pending.mode == "speed":
-            await rotator.command_speed(pending.value)
-        else:
-            await rotator.command_position(pending.value, pending.max_speed_rad_s)
+        try:
+            if pending.mode == "speed":
+                await rotator.command_speed(pending.value)
+            else:
+                await rotator.command_position(pending.value, pending.max_speed_rad_s)
+        except DriverError as error:
+            self.watch.motor_error = str(error)  # the supervisor's stop: the motor is lost
+            raise
+        except Exception as error:  # noqa: BLE001 - the magnet no longer follows the arm
+            # Logged and retried by the loop, the arm went on along the Navigator's commands
+            # while the motor stayed on its last one.
+            await self.safe_stop(
+                "fault", f"motor: a command failed: {type(error).__name__}: {error}"
+            )
 
     async def _safety_step(self, t_s: float) -> None:
         now = self.clock.now()
@@ -1628,3 +1649,17 @@ def _estimate_dict(est: Estimate) -> dict[str, Any]:
         "sensors_used": est.sensors_used,
         "failure": est.failure,
     }
+
+
+def _non_finite_part(command: ActuatorCommand) -> str | None:
+    """The name of the first part of ``command`` that is not finite, or None."""
+    parts = {
+        "center_m": command.center_m,
+        "spin_axis": command.spin_axis,
+        "moment_center_dir": command.moment_center_dir,
+        "motor_target": command.motor_target,
+    }
+    for name, value in parts.items():
+        if not np.all(np.isfinite(np.asarray(value, dtype=float))):
+            return name
+    return None

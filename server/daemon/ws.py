@@ -42,7 +42,8 @@ async def websocket(ws: WebSocket) -> None:
     # that line: it is answered at once, beside whatever the line is doing (an acknowledge
     # may wait seconds for a safe stop, a calibration ten for its frames).
     pending: asyncio.Queue[str] = asyncio.Queue(maxsize=_MAX_PENDING)
-    runner = asyncio.create_task(_answer_in_order(station, principal, client, pending))
+    started: set[asyncio.Task[None]] = set()
+    runner = asyncio.create_task(_answer_in_order(station, principal, client, pending, started))
     estops: set[asyncio.Task[None]] = set()
     try:
         while True:
@@ -66,11 +67,15 @@ async def websocket(ws: WebSocket) -> None:
         pass
     finally:
         station.hub.disconnect(client)
+        # What waits in the line is dropped with the client; what has started is carried out
+        # (an abort cut off while it waited for the control step left the insertion running).
         runner.cancel()
         sender.cancel()
         for task in (runner, sender):
             with contextlib.suppress(asyncio.CancelledError, WebSocketDisconnect, RuntimeError):
                 await task
+        if started:
+            await asyncio.gather(*started, return_exceptions=True)
 
 
 def _is_estop(text: str) -> bool:
@@ -85,11 +90,20 @@ def _is_estop(text: str) -> bool:
 
 
 async def _answer_in_order(
-    station: Station, principal: Principal, client: ClientQueue, pending: asyncio.Queue[str]
+    station: Station,
+    principal: Principal,
+    client: ClientQueue,
+    pending: asyncio.Queue[str],
+    started: set[asyncio.Task[None]],
 ) -> None:
+    """Answer the line's messages one at a time; each runs in a task of its own in
+    ``started``, shielded, so cancelling the line does not cut one off halfway."""
     while True:
         text = await pending.get()
-        await _answer(station, principal, client, text)
+        task = asyncio.create_task(_answer(station, principal, client, text))
+        started.add(task)
+        task.add_done_callback(started.discard)
+        await asyncio.shield(task)
 
 
 async def _answer(station: Station, principal: Principal, client: ClientQueue, text: str) -> None:
