@@ -27,6 +27,7 @@ from tests.daemon.harness import (
     loop_gaps,
     running,
     served,
+    start_inserting,
     until,
 )
 
@@ -195,6 +196,27 @@ async def test_estop_stops_the_motor_and_the_arm_at_once(tmp_path: Path) -> None
         assert station.workflow.state == "estop"
         assert sim.world.arm.target_position_base is None
         assert sim.world.motor.mode == "stopped"
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize("params", [{"force": True}, "now"])
+async def test_an_estop_with_parameters_it_does_not_take_still_stops(
+    tmp_path: Path, params: Any
+) -> None:
+    # Over the WebSocket the e-stop's parameters were checked like every operation's: a
+    # stray key got a 422 and the magnet went on.
+    async with served(config(tmp_path)) as (address, station):
+        async with httpx.AsyncClient(base_url=f"http://{address}") as client:
+            await start_inserting(client, station)
+        async with connect(f"ws://{address}/ws?token=capnav-observer") as ws:
+            message = {"type": "action", "id": 1, "action": "estop", "params": params}
+            await ws.send(json.dumps(message))
+            stopped = await _result_of(ws)
+        assert stopped["ok"] is True, stopped
+        assert "takes no parameters" in stopped["data"]["ignored"]
+        assert station.workflow.state == "estop"
+        world = station.devices.sim.world  # type: ignore[union-attr]
+        assert world.motor.mode == "stopped" and world.arm.target_position_base is None
 
 
 @pytest.mark.asyncio

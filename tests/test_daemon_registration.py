@@ -176,6 +176,9 @@ async def test_a_registration_needs_a_background_and_the_operators_confirmation(
         assert (await act(client, "calibrate")).status_code == 200
         refused = await act(client, "register", {"patient_and_capsule_away": False})
         assert refused.status_code == 409 and "patient_and_capsule_away: true" in refused.text
+        for loose in (1, "yes", "true"):  # pydantic's lax bool took these for a confirmation
+            vague = await act(client, "register", {"patient_and_capsule_away": loose})
+            assert vague.status_code == 422 and "patient_and_capsule_away" in vague.text
         bad = await act(client, "register", {**body, "heights_m": [0.2, -0.1]})
         assert bad.status_code == 422 and "heights_m" in bad.text
         too_low = await act(client, "register", {**body, "heights_m": [0.10]})

@@ -19,7 +19,14 @@ from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    StrictBool,
+    ValidationError,
+    field_validator,
+)
 
 from algorithms.navigator import NavigationError, WithdrawalMethod
 from drivers.errors import DriverError
@@ -48,8 +55,9 @@ class CalibrateParams(Params):
 
 
 class RegisterParams(Params):
-    patient_and_capsule_away: bool
-    """The operator's confirmation: the arm carries the magnet over the whole array."""
+    patient_and_capsule_away: StrictBool
+    """The operator's confirmation: the arm carries the magnet over the whole array. JSON
+    true itself: a confirmation is not coerced from 1 or "yes"."""
     frames_per_pose: int = Field(default=10, ge=1, le=200)
     heights_m: list[Annotated[float, Field(gt=0.0, le=0.6)]] = Field(
         default=list(DEFAULT_HEIGHTS_M), min_length=1, max_length=5
@@ -511,6 +519,14 @@ async def _execute(station: Station, principal: Principal, op: Operation, raw: A
         reason = station.workflow.why_not(op.name)
         if reason is not None:
             return OpResult(409, reason)
+    if op.name == "estop":
+        # A stop is carried out whatever came with it: a stray key or a broken body must not
+        # keep the magnet turning. What was ignored is said in the answer.
+        ignored = _ignored_body(raw)
+        result = await _run_handler(station, principal, op, NoParams())
+        if ignored is not None and result.ok:
+            result.data["ignored"] = ignored
+        return result
     if raw is None:
         raw = {}
     if isinstance(raw, UnreadableBody):
@@ -521,6 +537,21 @@ async def _execute(station: Station, principal: Principal, op: Operation, raw: A
         params = op.params.model_validate(raw)
     except ValidationError as error:
         return OpResult(422, validation_reason(error))
+    return await _run_handler(station, principal, op, params)
+
+
+def _ignored_body(raw: Any) -> str | None:
+    """What an e-stop's body held that an e-stop does not take, or None."""
+    if raw is None or raw == {}:
+        return None
+    if isinstance(raw, UnreadableBody):
+        return raw.reason
+    return f"an e-stop takes no parameters, got {raw!r:.200}"
+
+
+async def _run_handler(
+    station: Station, principal: Principal, op: Operation, params: Any
+) -> OpResult:
     try:
         data = await op.handler(station, principal, params)
     except LeaseError as error:
