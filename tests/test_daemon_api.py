@@ -27,7 +27,7 @@ from tests.daemon.harness import (
     loop_gaps,
     running,
     served,
-    start_inserting,
+    served_inserting,
     until,
 )
 
@@ -205,9 +205,7 @@ async def test_an_estop_with_parameters_it_does_not_take_still_stops(
 ) -> None:
     # Over the WebSocket the e-stop's parameters were checked like every operation's: a
     # stray key got a 422 and the magnet went on.
-    async with served(config(tmp_path)) as (address, station):
-        async with httpx.AsyncClient(base_url=f"http://{address}") as client:
-            await start_inserting(client, station)
+    async with served_inserting(config(tmp_path)) as (address, station):
         async with connect(f"ws://{address}/ws?token=capnav-observer") as ws:
             message = {"type": "action", "id": 1, "action": "estop", "params": params}
             await ws.send(json.dumps(message))

@@ -24,7 +24,7 @@ from tests.daemon.harness import (
     config,
     loop_gaps,
     running,
-    served,
+    served_inserting,
     start_inserting,
     until,
 )
@@ -115,9 +115,7 @@ async def test_a_stop_sent_over_the_websocket_stands_when_the_client_then_goes(
     # The line of a client's messages was cancelled on disconnect, the one running included:
     # an abort waiting for the control step's lock was cut off before the Navigator heard
     # it, and the next step set the insertion going again.
-    async with served(config(tmp_path)) as (address, station):
-        async with httpx.AsyncClient(base_url=f"http://{address}") as client:
-            await start_inserting(client, station)
+    async with served_inserting(config(tmp_path)) as (address, station):
         held = HeldStep(station)
         await asyncio.wait_for(held.entered.wait(), 5.0)
         async with connect(f"ws://{address}/ws?token=capnav-operator") as ws:

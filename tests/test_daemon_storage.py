@@ -245,9 +245,7 @@ async def test_a_graceful_stop_mid_insertion_keeps_the_whole_recorded_insertion(
     # closed the worker without storing the rest, and the restart resumed a shorter one.
     cfg = config(tmp_path)
     async with running(cfg) as (client, station):
-        await client.post("/api/lease", headers=OPERATOR)
-        assert (await act(client, "calibrate")).status_code == 200
-        assert (await act(client, "start_insertion")).status_code == 200
+        await start_inserting(client, station)
         nav = station.workflow.navigator
         assert nav is not None
         await until(lambda: len(nav.insertion_samples()[0]) >= 30, 20.0, "3 s of insertion")

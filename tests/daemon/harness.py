@@ -126,6 +126,15 @@ async def act(
     return await client.post(f"/api/workflow/{action}", json=body, headers=OPERATOR)
 
 
+@contextlib.asynccontextmanager
+async def served_inserting(cfg: StationConfig) -> AsyncIterator[tuple[str, Station]]:
+    """:func:`served`, with an insertion started (over REST) and commanding."""
+    async with served(cfg) as (address, station):
+        async with httpx.AsyncClient(base_url=f"http://{address}") as client:
+            await start_inserting(client, station)
+        yield address, station
+
+
 async def start_inserting(client: httpx.AsyncClient, station: Station) -> int:
     """Lease, calibrate and start an insertion; wait for its first actuator command.
     Returns the examination id."""
