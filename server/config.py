@@ -139,11 +139,21 @@ class StorageConfig(_Strict):
     """Where examinations, the audit log and the recordings go."""
 
     directory: Path = Path("var")
-    """Holds ``capnav.sqlite3`` and ``recordings/``."""
+    """Holds ``capnav.sqlite3`` and ``recordings/``. No comma: an examination's recording
+    parts are stored as one comma-joined list of paths."""
     record: bool = True
     """Write an MCAP recording per examination."""
     flush_s: float = Field(default=0.25, gt=0.0, le=10.0)
     """Longest time a recorded message waits in memory before it is on disk (real s)."""
+
+    @model_validator(mode="after")
+    def _no_comma_in_directory(self) -> StorageConfig:
+        if "," in str(self.directory):
+            raise ValueError(
+                f"directory {str(self.directory)!r}: must not contain a comma (the recording "
+                "parts are stored comma-joined: a comma would split a path in two)"
+            )
+        return self
 
 
 class GeometryConfig(_Strict):

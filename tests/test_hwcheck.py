@@ -71,6 +71,7 @@ def test_the_example_hardware_config_is_valid() -> None:
         ({"safety": {"arm_min_reach_m": 0.9, "arm_reach_m": 0.8}}, "arm_min_reach_m"),
         ({"simulation": {"pace": math.inf}}, "simulation.pace"),
         ({"geometry": {"base_position_m": [math.nan, 0.0, 0.0]}}, "geometry.base_position_m"),
+        ({"storage": {"directory": "/data/exams,2026"}}, "must not contain a comma"),
     ],
 )
 def test_bad_configs_name_the_key(data: dict[str, object], where: str) -> None:
