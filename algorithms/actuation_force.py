@@ -29,7 +29,7 @@ from scipy.optimize import least_squares
 
 from algorithms import magnetics
 from algorithms.actuation import actuator_spin_axis
-from algorithms.settings_checks import check_fields
+from algorithms.settings_checks import check_fields, finite_vector3
 
 FloatArray = NDArray[np.float64]
 
@@ -40,15 +40,8 @@ MotorMode = Literal["position", "speed"]
 _UP = np.array([0.0, 0.0, 1.0])
 
 
-def _vec3(value: object, name: str) -> FloatArray:
-    v = np.asarray(value, dtype=float)
-    if v.shape != (3,) or not np.all(np.isfinite(v)):
-        raise ValueError(f"{name}: expected 3 finite numbers, got {value!r}")
-    return v
-
-
 def _unit3(value: object, name: str) -> FloatArray:
-    v = _vec3(value, name)
+    v = finite_vector3(value, name)
     n = float(np.linalg.norm(v))
     if not n > 1e-12:
         raise ValueError(f"{name}: must not be zero")
@@ -173,9 +166,9 @@ def mean_force_over_rotation(
     -------
     RotationForce
     """
-    p_c = _vec3(capsule_position, "capsule_position")
+    p_c = finite_vector3(capsule_position, "capsule_position")
     axis = _unit3(capsule_axis, "capsule_axis")
-    p_a = _vec3(actuator_center, "actuator_center")
+    p_a = finite_vector3(actuator_center, "actuator_center")
     w = _unit3(spin_axis, "spin_axis")
     if not moment_Am2 > 0.0 or not capsule_moment_Am2 > 0.0:
         raise ValueError("moment_Am2 and capsule_moment_Am2 must be positive")
@@ -328,9 +321,9 @@ class ActuationStrategy:
         moment_sign_hint : int, optional
             The previous command's ``moment_sign``, for hysteresis.
         """
-        p_c = _vec3(capsule_position, "capsule_position")
+        p_c = finite_vector3(capsule_position, "capsule_position")
         axis = _unit3(capsule_axis, "capsule_axis")
-        center = _vec3(center_m, "center_m")
+        center = finite_vector3(center_m, "center_m")
         r = p_c - center
         dist = float(np.linalg.norm(r))
         if not dist > 0.0:
@@ -568,9 +561,9 @@ def place_actuator_for_force(
     PlacementSolution
     """
     lim = limits or PlacementLimits()
-    p_c = _vec3(capsule_position, "capsule_position")
+    p_c = finite_vector3(capsule_position, "capsule_position")
     axis = _unit3(capsule_axis, "capsule_axis")
-    f_des = _vec3(desired_force_N, "desired_force_N")
+    f_des = finite_vector3(desired_force_N, "desired_force_N")
     if vertical_free:
         if not (math.isfinite(preferred_distance_m) and preferred_distance_m > 0.0):
             raise ValueError(f"preferred_distance_m: expected > 0, got {preferred_distance_m!r}")
@@ -664,7 +657,7 @@ def place_actuator_for_force(
     if isinstance(initial, PlacementSolution):
         x, residual, used = solve_from(np.array(initial.unknowns, dtype=float), max_evaluations)
     elif initial is not None:
-        x, residual, used = solve_from(_vec3(initial, "initial"), max_evaluations)
+        x, residual, used = solve_from(finite_vector3(initial, "initial"), max_evaluations)
     else:
         x, residual, used = solve_from(cold_guess(), max_evaluations)
     if initial is not None and not residual <= tolerance_N and used < max_evaluations:

@@ -43,7 +43,7 @@ from algorithms.localization.types import Estimate
 from algorithms.mpc import MPCConfig, RobustMPC
 from algorithms.path import Path, PathConfig, generate_path
 from algorithms.propulsion import AutomaticPropulsion, PropulsionSettings
-from algorithms.settings_checks import check_fields, is_integer, is_real_number
+from algorithms.settings_checks import check_fields, finite_vector3, is_integer, is_real_number
 from algorithms.teleop import JogCommand, JogMapper, TeleopSettings
 from algorithms.trajectory_following import FollowerSettings, TrajectoryFollower, mpc_config_for
 
@@ -588,21 +588,19 @@ class Navigator:
             raise NavigationError(f"t_s: expected a finite time, got {t_s!r}")
         center = None
         if actuator_center_m is not None:
-            center = _finite_vector(actuator_center_m)
-            if center is None:
-                raise NavigationError(
-                    f"actuator_center_m: expected 3 finite numbers, got {actuator_center_m!r}"
-                )
+            try:
+                center = finite_vector3(actuator_center_m, "actuator_center_m")
+            except ValueError as error:
+                raise NavigationError(str(error)) from None
         if estimate is not None and estimate.status.has_estimate:
             for name in ("position_m", "velocity_m_s", "moment_dir", "heading"):
                 value = getattr(estimate, name)
                 if name == "heading" and value is None:
                     continue
-                if _finite_vector(value) is None:
-                    raise NavigationError(
-                        f"estimate.{name}: expected 3 finite numbers, got {value!r} "
-                        f"(status {estimate.status.value})"
-                    )
+                try:
+                    finite_vector3(value, f"estimate.{name}")
+                except ValueError as error:
+                    raise NavigationError(f"{error} (status {estimate.status.value})") from None
         return center
 
     def _step(
@@ -953,14 +951,3 @@ __all__ = [
     "NavigatorStep",
     "WithdrawalMethod",
 ]
-
-
-def _finite_vector(value: object) -> FloatArray | None:
-    """``value`` as a (3,) float array if it is 3 finite numbers, else None."""
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        return None
-    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
-        return None
-    return arr

@@ -27,6 +27,8 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
+from algorithms.settings_checks import finite_vector3
+
 FloatArray = NDArray[np.float64]
 
 DEFAULT_CRUISE_SPEED_M_S = 0.003
@@ -76,7 +78,7 @@ class _CallablePath:
         return self._length
 
     def point(self, s: float) -> FloatArray:
-        return _as_point(self._curve(s), "path(s)")
+        return finite_vector3(self._curve(s), "path(s)")
 
     def tangent(self, s: float) -> FloatArray:
         lo, hi = max(s - self._STEP, 0.0), min(s + self._STEP, 1.0)
@@ -159,8 +161,8 @@ def horizon_reference(
     positions = np.empty((horizon + 1, 3))
     velocities = np.empty((horizon + 1, 3))
     for k, s_k in enumerate(s):
-        positions[k] = _as_point(curve.point(float(s_k)), "path.point(s)")
-        tangent = _as_point(curve.tangent(float(s_k)), "path.tangent(s)")
+        positions[k] = finite_vector3(curve.point(float(s_k)), "path.point(s)")
+        tangent = finite_vector3(curve.tangent(float(s_k)), "path.tangent(s)")
         norm = float(np.linalg.norm(tangent))
         if norm == 0.0:
             raise ValueError(f"path.tangent({s_k:.6g}) is zero: the path has no direction there")
@@ -194,10 +196,3 @@ def speed_profile(
     )
     speed = np.where(in_cruise, v_start, v_start - decel * tau)
     return np.minimum(travelled, distance), np.maximum(speed, 0.0)
-
-
-def _as_point(value: Any, name: str) -> FloatArray:
-    point = np.asarray(value, dtype=float)
-    if point.shape != (3,) or not np.all(np.isfinite(point)):
-        raise ValueError(f"{name}: expected a finite 3-vector, got {value!r}")
-    return point

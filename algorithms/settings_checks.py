@@ -1,4 +1,5 @@
-"""Checks of the settings dataclasses' fields, with errors that name the field.
+"""Checks of the settings dataclasses' fields and of the algorithms' vector inputs, with
+errors that name the field.
 
 Every settings class of :mod:`algorithms` is frozen and checked once, in ``__post_init__``: a
 value that is not finite or is out of range would otherwise surface later as a wrong motion
@@ -11,6 +12,9 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping
 from numbers import Integral, Real
+
+import numpy as np
+from numpy.typing import NDArray
 
 
 def _value(settings: object, name: str) -> object:
@@ -88,3 +92,21 @@ def check_fields(
         raw = _value(settings, name)
         if not (is_integer(raw) and int(raw) >= least):  # type: ignore[call-overload]
             raise ValueError(f"{owner}.{name}: expected an integer >= {least}, got {raw!r}")
+
+
+def finite_vector3(value: object, name: str) -> NDArray[np.float64]:
+    """``value`` as a float array of shape (3,).
+
+    Raises
+    ------
+    ValueError
+        ``"<name>: expected 3 finite numbers, got <value>"`` for anything else (another
+        shape, a NaN or an infinity, something that is not numbers at all).
+    """
+    try:
+        array = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        array = np.full(1, np.nan)
+    if array.shape != (3,) or not np.all(np.isfinite(array)):
+        raise ValueError(f"{name}: expected 3 finite numbers, got {value!r}")
+    return array

@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from algorithms.actuation import actuator_spin_axis, lead_placement
+from algorithms.settings_checks import finite_vector3
 
 FloatArray = NDArray[np.float64]
 
@@ -188,13 +189,6 @@ def _unit(v: FloatArray, name: str) -> FloatArray:
     return np.asarray(v / norm, dtype=float)
 
 
-def _vector3(v: FloatArray, name: str) -> FloatArray:
-    a = np.asarray(v, dtype=float)
-    if a.shape != (3,) or not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} must be a finite 3-vector, got shape {a.shape}")
-    return a
-
-
 def jog_axes(heading: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Forward and left unit vectors for a capsule heading.
 
@@ -210,7 +204,7 @@ def jog_axes(heading: FloatArray) -> tuple[FloatArray, FloatArray]:
     left : ndarray, shape (3,)
         ẑ × heading, normalised: horizontal and ⟂ to the heading.
     """
-    forward = _unit(_vector3(heading, "capsule_heading"), "capsule_heading")
+    forward = _unit(finite_vector3(heading, "capsule_heading"), "capsule_heading")
     left = np.cross(_UP, forward)
     if np.linalg.norm(left) < 1e-9:
         raise ValueError("capsule_heading is vertical; left/right are undefined")
@@ -288,8 +282,8 @@ class JogMapper:
         TeleopTarget or None
             None before any command was ever submitted (nothing to command).
         """
-        p_c = _vector3(capsule_position, "capsule_position")
-        p_a = _vector3(current_actuator_center, "current_actuator_center")
+        p_c = finite_vector3(capsule_position, "capsule_position")
+        p_a = finite_vector3(current_actuator_center, "current_actuator_center")
         forward, left = jog_axes(capsule_heading)
         if not math.isfinite(t_s):
             raise ValueError("t_s is not finite")

@@ -51,7 +51,7 @@ from algorithms.constants import GRAVITY_M_S2
 from algorithms.mpc import MPCConfig, RobustMPC
 from algorithms.path import Path
 from algorithms.reference import horizon_reference
-from algorithms.settings_checks import check_fields, is_real_number
+from algorithms.settings_checks import check_fields, finite_vector3, is_real_number
 
 FloatArray = NDArray[np.float64]
 
@@ -405,14 +405,14 @@ class TrajectoryFollower:
         # reference, the clocks and the warm starts as they were.
         if not (is_real_number(t_s) and math.isfinite(t_s)):
             raise ValueError(f"t_s: expected a finite time, got {t_s!r}")
-        p = _checked_vector(position_m, "position_m")
-        v = _checked_vector(velocity_m_s, "velocity_m_s")
+        p = finite_vector3(position_m, "position_m")
+        v = finite_vector3(velocity_m_s, "velocity_m_s")
         if heading is not None:
-            _checked_vector(heading, "heading")
+            finite_vector3(heading, "heading")
         if moment_dir is not None:
-            _checked_vector(moment_dir, "moment_dir")
+            finite_vector3(moment_dir, "moment_dir")
         if actuator_center_m is not None:
-            _checked_vector(actuator_center_m, "actuator_center_m")
+            finite_vector3(actuator_center_m, "actuator_center_m")
         if self._last_t is not None and t_s < self._last_t:
             raise ValueError(f"t_s: went backward ({t_s} < {self._last_t})")
         gap = 0.0 if self._last_t is None else t_s - self._last_t
@@ -539,14 +539,3 @@ __all__ = [
     "TrajectoryFollower",
     "mpc_config_for",
 ]
-
-
-def _checked_vector(value: object, name: str) -> FloatArray:
-    """``value`` as a (3,) float array; ValueError naming ``name`` unless 3 finite numbers."""
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        arr = np.full(1, np.nan)
-    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name}: expected 3 finite numbers, got {value!r}")
-    return arr
