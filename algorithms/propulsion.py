@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from algorithms.actuation import lead_placement
 from algorithms.actuation_force import ActuationStrategy, ActuatorCommand
-from algorithms.settings_checks import check_fields
+from algorithms.settings_checks import check_fields, finite_vector3
 
 FloatArray = NDArray[np.float64]
 
@@ -146,9 +146,7 @@ def _rotate_about_up(v: FloatArray, angle: float) -> FloatArray:
 def _unit_or_none(v: FloatArray | None, name: str) -> FloatArray | None:
     if v is None:
         return None
-    a = np.asarray(v, dtype=float)
-    if a.shape != (3,) or not np.all(np.isfinite(a)):
-        raise ValueError(f"{name}: expected 3 finite numbers or None, got {v!r}")
+    a = finite_vector3(v, name)
     n = float(np.linalg.norm(a))
     return a / n if n > 1e-12 else None
 
@@ -250,23 +248,15 @@ class AutomaticPropulsion:
         PropulsionStep
         """
         cfg = self.settings
-        p_c = np.asarray(position, dtype=float)
-        if p_c.shape != (3,) or not np.all(np.isfinite(p_c)):
-            raise ValueError(f"position: expected 3 finite numbers, got {position!r}")
+        p_c = finite_vector3(position, "position")
         if not math.isfinite(t_s):
             raise ValueError(f"t_s: expected a finite time, got {t_s!r}")
         if self._last_t is not None and t_s < self._last_t:
             raise ValueError(f"t_s: went backward ({t_s} < {self._last_t})")
         h = _unit_or_none(heading, "heading")
-        v = np.zeros(3) if velocity is None else np.asarray(velocity, dtype=float)
-        if v.shape != (3,) or not np.all(np.isfinite(v)):
-            raise ValueError(f"velocity: expected 3 finite numbers or None, got {velocity!r}")
+        v = np.zeros(3) if velocity is None else finite_vector3(velocity, "velocity")
         if moment_dir is not None:
-            u = np.asarray(moment_dir, dtype=float)
-            if u.shape != (3,) or not np.all(np.isfinite(u)):
-                raise ValueError(
-                    f"moment_dir: expected 3 finite numbers or None, got {moment_dir!r}"
-                )
+            finite_vector3(moment_dir, "moment_dir")
         # Everything is checked: from here on the step changes state.
         gap = 0.0 if self._last_t is None else t_s - self._last_t
         held = max(0.0, gap - cfg.max_step_gap_s)

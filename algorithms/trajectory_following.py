@@ -251,9 +251,7 @@ class TrajectoryFollower:
         capsule_moment_Am2: float,
         settings: FollowerSettings | None = None,
     ) -> None:
-        if isinstance(s_goal, bool) or not (
-            is_real_number(s_goal) and math.isfinite(s_goal) and 0.0 <= s_goal <= 1.0
-        ):
+        if not (is_real_number(s_goal) and math.isfinite(s_goal) and 0.0 <= s_goal <= 1.0):
             raise ValueError(f"s_goal: expected a path coordinate in [0, 1], got {s_goal!r}")
         self.path = path
         self.s_goal = float(s_goal)
