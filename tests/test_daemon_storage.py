@@ -275,6 +275,8 @@ async def test_a_recorder_that_dies_on_any_error_stops_the_station(tmp_path: Pat
         assert latch is not None and latch.kind == "fault"
         assert latch.reason.startswith("recording failed") and "TypeError" in latch.reason
         assert recorder.failed is not None and not recorder._thread.is_alive()
+        # The latch comes first and the devices' stops after it: wait for them.
+        await until(lambda: station.safe_stops_completed > 0, 5.0, "the devices stopped")
         world = station.devices.sim.world  # type: ignore[union-attr]
         assert world.motor.mode == "stopped" and world.arm.target_position_base is None
         # What was written before stays readable.
