@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import signal
+import sqlite3
 from pathlib import Path
 from typing import Any
 
@@ -74,6 +75,36 @@ async def test_a_second_withdrawal_adds_to_the_first_ones_results(tmp_path: Path
         both = await _stored(client, exam)
         assert [(r["visit"], r["goal_id"]) for r in both] == [(0, 0), (1, 1)]
         assert both[0] == first[0]
+
+
+@pytest.mark.asyncio
+async def test_a_database_that_refuses_to_mark_the_examination_running_is_no_failure(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The mark was not caught like a refused save: start_withdrawal answered 500 with the
+    # withdrawal running, and at its end the control step raised out to the loop.
+    async with running(config(tmp_path)) as (client, station):
+        await _insert_and_plan(client, station)
+        exam = station.workflow.examination_id
+        assert exam is not None and station.storage is not None
+        refused: list[int] = []
+
+        def locked(examination_id: int) -> None:
+            refused.append(examination_id)
+            raise sqlite3.OperationalError("database is locked")
+
+        monkeypatch.setattr(station.storage, "mark_running", locked)
+        reply = await act(client, "start_withdrawal", {"method": "teleop", "visits": [0]})
+        assert reply.status_code == 200, reply.text
+        await _visit_by_teleop(client, station)
+        await until(lambda: station.workflow.state == "complete", 10.0, "complete")
+        ticks = station.loops["control"].stats.ticks
+        await until(lambda: station.loops["control"].stats.ticks > ticks + 5, 5.0, "ticks")
+        assert refused == [exam, exam]  # tried at the start and at the end
+        assert station.loops["control"].stats.errors == 0
+        assert station.workflow.latch is None
+        monkeypatch.undo()
+        assert [r["visit"] for r in await _stored(client, exam)] == [0]
 
 
 @pytest.mark.asyncio

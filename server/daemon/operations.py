@@ -282,8 +282,7 @@ async def _start_withdrawal(
         station.note_new_results_list()  # this withdrawal's results go after the earlier ones
         nav.start_withdrawal(station.clock.now(), p.method, indices)
     wf.visit_goal_ids = [wf.goal_entries[i].id for i in nav.visits]
-    if station.storage is not None and wf.examination_id is not None:
-        station.storage.mark_running(wf.examination_id)
+    station.mark_examination_running()
     station._save()
     station.event("withdrawal-started", f"method {p.method}, visits {wf.visit_goal_ids}")
     return {"visits": wf.visit_goal_ids, "method": p.method}

@@ -772,8 +772,17 @@ class Station:
         self._save()
         if name == "withdrawal-complete":
             self.arm_goal = None
-            if self.storage is not None and self.workflow.examination_id is not None:
-                self.storage.mark_running(self.workflow.examination_id)
+            self.mark_examination_running()
+
+    def mark_examination_running(self) -> None:
+        """Store that the examination goes on (a daemon that stops now resumes it); a
+        database that refuses is logged, as a refused save is (:meth:`_save`)."""
+        if self.storage is None or self.workflow.examination_id is None:
+            return
+        try:
+            self.storage.mark_running(self.workflow.examination_id)
+        except sqlite3.Error as error:
+            log.error("storage: the examination was not marked running: %s", error)
 
     def last_visit(self) -> int | None:
         nav = self.workflow.navigator
