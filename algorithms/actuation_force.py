@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Literal
+from typing import Literal, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -277,6 +277,14 @@ class ActuationStrategy:
                 "ActuationStrategy.flip_threshold: expected a cosine in [-1, 1], "
                 f"got {self.flip_threshold!r}"
             )
+
+    @classmethod
+    def named(cls, method: str) -> ActuationStrategy:
+        """The strategy of the method named in any case ("rrma", "CRMA", ...), every other
+        setting at its default."""
+        if not isinstance(method, str):
+            raise ValueError(f"method: expected 'DMA', 'CRMA' or 'RRMA', got {method!r}")
+        return cls(kind=cast(StrategyKind, method.upper()))  # the check refuses the others
 
     @property
     def profile(self) -> Profile:

@@ -20,14 +20,30 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
+ActuationName = Literal["dma", "crma", "rrma"]
+"""The paper's three actuation methods: dragging (DMA), continuous rotation (CRMA, a threaded
+capsule) and reciprocal rotation (RRMA, the paper's system)."""
+
+
+class NavigationConfig(_Strict):
+    """How the Navigator moves the capsule."""
+
+    actuation: ActuationName = "rrma"
+    """The actuation method of every phase. RRMA is the paper's system; CRMA turns the magnet
+    on continuously (motor speed mode) and needs a threaded capsule; DMA drags the capsule
+    with the magnet held still."""
+
+
 class SimulationConfig(_Strict):
     """The simulated world behind the ``sim`` devices."""
 
     scenario: str = "pvc-straight"
     """A built-in scenario name or a scenario JSON file."""
     seed: int = 0
-    actuation: Literal["dma", "crma", "rrma"] = "rrma"
-    """Which capsule is in the tube: CRMA's is threaded."""
+    actuation: ActuationName | None = None
+    """Which capsule is in the tube (CRMA's is threaded); unset: the one
+    ``[navigation] actuation`` is made for. Set apart from it, the Navigator drives a capsule
+    its method was not made for (a study of the mismatch)."""
     pace: float = Field(default=1.0, gt=0.0)
     """Simulated seconds per real second."""
 
@@ -248,6 +264,7 @@ class StationConfig(_Strict):
     """The whole station. Every section is optional; the defaults are the simulated station."""
 
     simulation: SimulationConfig = SimulationConfig()
+    navigation: NavigationConfig = NavigationConfig()
     arm: ArmConfig = SimArmConfig()
     rotator: RotatorConfig = SimRotatorConfig()
     magnetometers: MagnetometersConfig = SimMagnetometersConfig()
@@ -256,6 +273,12 @@ class StationConfig(_Strict):
     storage: StorageConfig = StorageConfig()
     geometry: GeometryConfig = GeometryConfig()
     safety: SafetyConfig = SafetyConfig()
+
+    @property
+    def simulated_capsule(self) -> ActuationName:
+        """The actuation the simulated capsule is made for: ``[simulation] actuation``, or
+        unset, ``[navigation] actuation``."""
+        return self.simulation.actuation or self.navigation.actuation
 
     @property
     def simulated(self) -> bool:

@@ -19,7 +19,6 @@ from server.config import (
     AK8963MagnetometersConfig,
     RMDRotatorConfig,
     SimRotatorConfig,
-    SimulationConfig,
     StationConfig,
     URArmConfig,
 )
@@ -43,13 +42,15 @@ class StationDevices:
     before the devices connect and closed after they disconnect."""
 
 
-def build_sim_station(simulation: SimulationConfig) -> SimStation:
-    """The simulated world the ``sim`` devices share, on a clock paced as configured."""
+def build_sim_station(config: StationConfig) -> SimStation:
+    """The simulated world the ``sim`` devices share, on a clock paced as configured, with
+    the capsule :attr:`~server.config.StationConfig.simulated_capsule` names."""
+    simulation = config.simulation
     return SimStation(
         load_scenario(simulation.scenario),
         SimClock(pace=simulation.pace),
         seed=simulation.seed,
-        actuation=Actuation(simulation.actuation),
+        actuation=Actuation(config.simulated_capsule),
     )
 
 
@@ -75,7 +76,7 @@ def build_devices(config: StationConfig) -> StationDevices:
             f"{config.magnetometers.implementation}); use capnav hw check to test one device"
         )
     if "sim" in kinds:
-        sim = build_sim_station(config.simulation)
+        sim = build_sim_station(config)
         peers: list[Any] = []
         rotator_options = config.rotator
         assert isinstance(rotator_options, SimRotatorConfig)

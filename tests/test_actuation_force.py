@@ -274,6 +274,14 @@ def test_dma_holds_and_crma_spins() -> None:
         ActuationStrategy("SPIN")  # type: ignore[arg-type]
 
 
+def test_a_strategy_named_in_any_case_is_that_method_with_its_defaults() -> None:
+    assert ActuationStrategy.named("crma") == ActuationStrategy("CRMA")
+    assert ActuationStrategy.named("Rrma") == ActuationStrategy()
+    for bad in ("spin", "", None, 3):
+        with pytest.raises(ValueError, match="expected 'DMA', 'CRMA' or 'RRMA'"):
+            ActuationStrategy.named(bad)  # type: ignore[arg-type]
+
+
 def test_a_reversed_shaft_is_the_same_actuation_at_every_instant() -> None:
     from algorithms.actuation_force import reversed_shaft
 

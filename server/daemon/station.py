@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from algorithms.actuation_force import ActuatorCommand
+from algorithms.actuation_force import ActuationStrategy, ActuatorCommand
 from algorithms.calibration import ActuatorRegistration, BackgroundResult, capture_background
 from algorithms.localization import ArrayModel, Estimate
 from algorithms.localization.report_history import ActuatorReportHistory
@@ -184,7 +184,9 @@ class Station:
         )
         self.capsule_moment_Am2 = capsule_moment
         self.navigator_config = NavigatorConfig(
-            actuator_moment_Am2=actuator_moment, capsule_moment_Am2=capsule_moment
+            actuator_moment_Am2=actuator_moment,
+            capsule_moment_Am2=capsule_moment,
+            strategy=ActuationStrategy.named(config.navigation.actuation),
         )
         self.mapping = ActuatorMapping(kinematics, math.radians(motor_params.max_speed_dps))
         self.configured_geometry = registration_of(kinematics)
@@ -1349,7 +1351,7 @@ class Station:
             return {
                 "simulated": hashlib.sha256(text.encode("utf-8")).hexdigest(),
                 "seed": sim.seed,
-                "actuation": sim.actuation,
+                "actuation": self.config.simulated_capsule,
             }
         g = self.config.geometry
         layout = np.round(np.asarray(self.devices.magnetometers.sensor_positions_m), 6)
@@ -1571,6 +1573,7 @@ class Station:
             "calibrated": wf.calibrated,
             "busy": wf.busy,
             "registration": self.registration.as_dict(figures=False),
+            "actuation": self.navigator_config.strategy.kind.lower(),
             "method": None if nav is None or nav.method is None else nav.method.value,
             "visit": None if nav is None else nav.current_visit,
             "visit_method": None

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from algorithms.actuation_force import ActuationStrategy, ActuatorCommand, StrategyKind
+from algorithms.actuation_force import ActuationStrategy, ActuatorCommand
 from algorithms.localization.types import Estimate
 from algorithms.navigator import Navigator, NavigatorConfig
 from server.evaluation.lockstep import LockStepStation
@@ -25,13 +25,6 @@ from simulators.oracle import InsertionReferee, time_limit_for
 from simulators.world import Actuation
 
 FloatArray = NDArray[np.float64]
-
-_STRATEGY_KIND: dict[Actuation, StrategyKind] = {
-    Actuation.DMA: "DMA",
-    Actuation.CRMA: "CRMA",
-    Actuation.RRMA: "RRMA",
-}
-
 
 EVALUATION_RESCUE_TIME_LIMIT_S = 2.0
 """The MPC's rescue-solve cap in the lock-step evaluation, s: far above any solve (p99
@@ -44,7 +37,7 @@ def navigator_config_for(actuation: Actuation | str) -> NavigatorConfig:
     """The Navigator with every setting at its default but the actuation method (and the
     MPC's rescue uncapped, :data:`EVALUATION_RESCUE_TIME_LIMIT_S`)."""
     return NavigatorConfig(
-        strategy=ActuationStrategy(kind=_STRATEGY_KIND[Actuation(actuation)]),
+        strategy=ActuationStrategy.named(Actuation(actuation).value),
         mpc_rescue_time_limit_s=EVALUATION_RESCUE_TIME_LIMIT_S,
     )
 
