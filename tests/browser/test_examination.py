@@ -84,6 +84,10 @@ def trail_length(ui: UI) -> float:
 def test_whole_examination(ui: UI, make_ui: Callable[[], UI]) -> None:
     ui.login()
     ui.screenshot("01-idle")
+    # The method the station moves the capsule with, named in the header.
+    actuation = ui.page.locator("#actuation")
+    ui.page.wait_for_function("document.getElementById('actuation').textContent === 'RRMA'")
+    assert "rocked" in (actuation.get_attribute("title") or "")
     assert ui.page.locator('#steps li.current[data-step="insertion"]').count() == 1
     # Idle: calibrate first (the background capture); start is disabled until then.
     start = ui.action_button("start_insertion")

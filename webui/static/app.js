@@ -8,7 +8,7 @@ import { StripChart } from "./plots.js";
 import { Teleop } from "./teleop.js";
 import { GoalList, ProgressTable, parseVisits } from "./goals.js";
 import { History } from "./history.js";
-import { METHOD_NAMES } from "./names.js";
+import { ACTUATION_NAMES, METHOD_NAMES } from "./names.js";
 
 const $ = (id) => document.getElementById(id);
 
@@ -762,6 +762,9 @@ function renderStatus() {
   pill.textContent = s.paused ? `${s.state} (paused)` : s.state;
   pill.dataset.state = s.state;
   document.body.dataset.state = s.state;
+  const actuation = $("actuation");
+  actuation.textContent = s.actuation.toUpperCase();
+  actuation.title = `Actuation: ${ACTUATION_NAMES[s.actuation] || s.actuation}`;
 
   // The step sequence; a fault or e-stop keeps the step it interrupted.
   const step = STEP_OF_STATE[s.phase || s.state] || ui.lastStep || "insertion";
