@@ -400,7 +400,8 @@ async def test_an_estop_on_the_websocket_does_not_wait_behind_a_slow_command(
 
         monkeypatch.setattr(station, "calibrate", slow_calibration)
         await ws.send(json.dumps({"type": "action", "id": 2, "action": "calibrate"}))
-        await asyncio.sleep(0.05)
+        # In its handler, not still in line (an e-stop first would make it a quick 409).
+        await until(lambda: station.workflow.busy == "calibrate", 5.0, "the calibration")
         started = time.perf_counter()
         await ws.send(json.dumps({"type": "estop", "id": 3}))
         try:

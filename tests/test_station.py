@@ -31,7 +31,12 @@ async def test_the_three_devices_share_one_world() -> None:
         before = await sensors.read_frame()
         await motor.command_speed(math.radians(360.0))
         await station.clock.sleep_until(station.clock.now() + 0.3)
+        # read_frame() gives the OLDEST queued frame: the one after `before` may have been swept
+        # before the command (a late background task queues several at once). The newest:
         after = await sensors.read_frame()
+        for _ in range(sensors.frames_queued()):
+            after = await sensors.read_frame()
+        assert after.t_s > before.t_s + 0.25, (before.t_s, after.t_s)
         # The actuator turned: the field the array sees changed by far more than noise.
         assert abs(after.B_T - before.B_T).max() > 50e-6
         assert after.t_s > before.t_s
@@ -49,10 +54,12 @@ async def test_the_array_says_how_many_frames_wait_to_be_read() -> None:
         first = await sensors.read_frame()
         await station.clock.sleep_until(station.clock.now() + 0.1)  # ten sweeps unread
         # Every sweep completed by now counts, whether or not the background task has run.
-        completed = int((station.clock.now() - first.t_s) / 0.01)
+        # frames_queued() reads the clock itself, a moment after this line: bracket it.
+        completed_before = int((station.clock.now() - first.t_s) / 0.01)
         queued = sensors.frames_queued()
+        completed = int((station.clock.now() - first.t_s) / 0.01)
         # A frame is out a sweep and the sensors' jitter after its start, within a step.
-        assert completed - 3 <= queued <= completed, (queued, completed)
+        assert completed_before - 3 <= queued <= completed, (queued, completed_before, completed)
         frames = [await sensors.read_frame() for _ in range(queued)]
         assert [f.t_s for f in frames] == pytest.approx(
             [first.t_s + 0.01 * (k + 1) for k in range(queued)]

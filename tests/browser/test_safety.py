@@ -35,7 +35,16 @@ def start_insertion(ui: UI) -> None:
 
 
 def assert_stays_put(ui: UI) -> None:
-    ui.page.wait_for_timeout(300)  # let the stop's deceleration finish
+    # A fault's latch (what the page shows) comes before the devices' stops: wait for them,
+    # then for the arm's deceleration (at most 0.1 s) to end.
+    station = ui.daemon.station
+    for _ in range(100):
+        if ui.daemon.on_loop(lambda: station.safe_stops_running == 0):
+            break
+        ui.page.wait_for_timeout(50)
+    else:
+        raise AssertionError("the safe stop did not end within 5 s")
+    ui.page.wait_for_timeout(300)
     before = actuator_position(ui)
     ui.page.wait_for_timeout(700)
     after = actuator_position(ui)

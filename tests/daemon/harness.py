@@ -142,9 +142,30 @@ async def start_inserting(client: httpx.AsyncClient, station: Station) -> int:
     assert (await act(client, "calibrate")).status_code == 200
     reply = await act(client, "start_insertion")
     assert reply.status_code == 200, reply.text
-    await until(lambda: station.arm_goal is not None, 10.0, "the first command")
+    try:
+        await until(
+            lambda: station.arm_goal is not None or station.workflow.latch is not None,
+            10.0,
+            "the first command",
+        )
+    except AssertionError as error:
+        raise AssertionError(f"{error} ({_why_no_command(station)})") from None
+    assert station.workflow.latch is None, station.workflow.latch
     exam: int = reply.json()["examination_id"]
     return exam
+
+
+def _why_no_command(station: Station) -> str:
+    """What a station that commands nothing is doing, for a failure to say."""
+    estimate = station.estimate
+    step = station.last_step
+    return (
+        f"hold_reason={station.hold_reason!r}, tracker_ready={station.tracker_ready}, "
+        f"estimate={None if estimate is None else estimate.status}, "
+        f"localization ticks={station.localization_stats.ticks}, "
+        f"last step mode={None if step is None else step.mode}, "
+        f"loops={station.loop_stats()}"
+    )
 
 
 @contextlib.asynccontextmanager
