@@ -84,8 +84,10 @@ async def test_a_stop_during_a_control_step_stands(tmp_path: Path, action: str) 
         held = HeldStep(station)
         await asyncio.wait_for(held.entered.wait(), 5.0)
         sent = motor_commands(station)
+        epoch = station.command_epoch
         request = asyncio.create_task(act(client, action))
-        await asyncio.sleep(0.05)  # the action has stopped the devices and waits for the step
+        # The action has halted the commands (and then waits for the step's lock).
+        await until(lambda: station.command_epoch > epoch, 5.0, f"the {action} to halt")
         held.release.set()
         reply = await asyncio.wait_for(request, 10.0)
         assert reply.status_code == 200, reply.text
@@ -118,9 +120,12 @@ async def test_a_stop_sent_over_the_websocket_stands_when_the_client_then_goes(
     async with served_inserting(config(tmp_path)) as (address, station):
         held = HeldStep(station)
         await asyncio.wait_for(held.entered.wait(), 5.0)
+        epoch = station.command_epoch
         async with connect(f"ws://{address}/ws?token=capnav-operator") as ws:
             await ws.send(f'{{"type": "action", "action": "{action}", "id": 1}}')
-            await asyncio.sleep(0.1)  # the action has stopped the devices, waits for the lock
+            # The action has started (halted the commands) and waits for the lock: only now
+            # is it one the disconnect must not cut off (a message still in line is dropped).
+            await until(lambda: station.command_epoch > epoch, 5.0, f"the {action} to start")
         await asyncio.sleep(0.2)  # the client is gone
         held.release.set()
         nav = station.workflow.navigator
@@ -128,6 +133,27 @@ async def test_a_stop_sent_over_the_websocket_stands_when_the_client_then_goes(
         await until(
             lambda: station.workflow.state != "insertion" or nav.paused, 5.0, f"the {action}"
         )
+        await asyncio.sleep(0.3)  # several control periods: nothing sets it going again
+        assert station.stopped and station.arm_goal is None and station.motor_pending is None
+
+
+@pytest.mark.asyncio
+async def test_a_stop_still_in_line_when_the_client_goes_is_carried_out(tmp_path: Path) -> None:
+    # A message still in the line was dropped with its client: an abort sent behind a pause
+    # that waited for the control step was lost when the page closed, and the examination
+    # stayed in its insertion (paused) instead of ending it.
+    async with served_inserting(config(tmp_path)) as (address, station):
+        held = HeldStep(station)
+        await asyncio.wait_for(held.entered.wait(), 5.0)
+        epoch = station.command_epoch
+        async with connect(f"ws://{address}/ws?token=capnav-operator") as ws:
+            await ws.send('{"type": "action", "action": "pause", "id": 1}')
+            await until(lambda: station.command_epoch > epoch, 5.0, "the pause to start")
+            await ws.send('{"type": "action", "action": "abort", "id": 2}')
+            await asyncio.sleep(0.2)  # in the line behind the pause
+        await asyncio.sleep(0.2)  # the client is gone
+        held.release.set()
+        await until(lambda: station.workflow.state != "insertion", 5.0, "the abort")
         await asyncio.sleep(0.3)  # several control periods: nothing sets it going again
         assert station.stopped and station.arm_goal is None and station.motor_pending is None
 

@@ -67,26 +67,58 @@ async def websocket(ws: WebSocket) -> None:
         pass
     finally:
         station.hub.disconnect(client)
-        # What waits in the line is dropped with the client; what has started is carried out
-        # (an abort cut off while it waited for the control step left the insertion running).
+        # What has started is carried out (an abort cut off while it waited for the control
+        # step left the insertion running). Of what waits in the line, the stops are carried
+        # out in their order (the physician who sent one and closed the page meant it) and
+        # the rest is dropped with the client.
         runner.cancel()
         sender.cancel()
         for task in (runner, sender):
             with contextlib.suppress(asyncio.CancelledError, WebSocketDisconnect, RuntimeError):
                 await task
+        stops = [text for text in _drain(pending) if _action_of(text) in _STOPS]
+        if stops:
+            task = asyncio.create_task(_answer_each(station, principal, client, stops))
+            started.add(task)
         if started:
             await asyncio.gather(*started, return_exceptions=True)
 
 
+_STOPS = ("abort", "pause")
+"""The actions that only stop motion: carried out even when their client has gone before
+their turn came (an e-stop never waits for a turn)."""
+
+
+def _drain(pending: asyncio.Queue[str]) -> list[str]:
+    texts = []
+    while not pending.empty():
+        texts.append(pending.get_nowait())
+    return texts
+
+
+async def _answer_each(
+    station: Station, principal: Principal, client: ClientQueue, texts: list[str]
+) -> None:
+    for text in texts:
+        await _answer(station, principal, client, text)
+
+
 def _is_estop(text: str) -> bool:
+    return _action_of(text) == "estop"
+
+
+def _action_of(text: str) -> object:
+    """The action a message asks for ("estop" for an e-stop message), or None."""
     try:
         message = json.loads(text)
     except json.JSONDecodeError:
-        return False
+        return None
     if not isinstance(message, dict):
-        return False
+        return None
     kind = message.get("type")
-    return kind == "estop" or (kind == "action" and message.get("action") == "estop")
+    if kind == "estop":
+        return "estop"
+    return message.get("action") if kind == "action" else None
 
 
 async def _answer_in_order(
