@@ -8,6 +8,7 @@ import ast
 import asyncio
 import json
 import logging
+import time
 from pathlib import Path
 
 import numpy as np
@@ -92,6 +93,33 @@ def test_a_recording_whose_writer_never_finished_is_readable(tmp_path: Path) -> 
     assert messages[0].schema == "capnav.MagFrame"
     recorder.close()
     assert len(list(read_recording(tmp_path / "r.mcap"))) == 500
+
+
+def test_a_flush_after_the_writer_failed_waits_for_it_to_finish_the_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The safe stop flushes "so that everything up to the stop is on the disk before anyone
+    # looks": with the writer failed, flush returned at once while the dying thread was
+    # still writing the file's index.
+    recorder = Recorder(tmp_path / "r.mcap", SimClock(), flush_s=0.05)
+    for k in range(50):
+        recorder.write("/mag/raw", {"t_s": k * 0.01, "B_T": np.ones((80, 3)) * k}, k * 0.01)
+    assert recorder.flush()
+    finish = recorder._writer.finish
+
+    def slow_finish() -> None:
+        time.sleep(0.3)
+        finish()
+
+    monkeypatch.setattr(recorder._writer, "finish", slow_finish)
+    recorder.write("/workflow/event", {"unencodable": {1, 2}})
+    deadline = time.monotonic() + 5.0
+    while recorder.failed is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert recorder.failed is not None and "TypeError" in recorder.failed
+    assert recorder.flush() is False  # nothing more will be written
+    assert not recorder._thread.is_alive()
+    assert len(list(read_recording(tmp_path / "r.mcap"))) == 50
 
 
 @pytest.mark.asyncio
@@ -274,9 +302,12 @@ async def test_a_recorder_that_dies_on_any_error_stops_the_station(tmp_path: Pat
         latch = station.workflow.latch
         assert latch is not None and latch.kind == "fault"
         assert latch.reason.startswith("recording failed") and "TypeError" in latch.reason
-        assert recorder.failed is not None and not recorder._thread.is_alive()
-        # The latch comes first and the devices' stops after it: wait for them.
-        await until(lambda: station.safe_stops_completed > 0, 5.0, "the devices stopped")
+        assert recorder.failed is not None
+        # The latch comes first and the devices' stops after it: wait for them. The stop
+        # ends with the recording flushed: for a failed writer, once it has finished the
+        # file (it sets `failed` before it does).
+        await until(lambda: station.safe_stops_completed > 0, 5.0, "the safe stop to end")
+        assert not recorder._thread.is_alive()
         world = station.devices.sim.world  # type: ignore[union-attr]
         assert world.motor.mode == "stopped" and world.arm.target_position_base is None
         # What was written before stays readable.

@@ -275,7 +275,10 @@ class Recorder:
     def flush(self, timeout_s: float = 2.0) -> bool:
         """Write out everything queued so far; wait (real time) until it is on the file."""
         if self.failed is not None:
-            return False  # the writer is gone: nothing will be written
+            # Nothing more will be written; the dying writer may still be finishing what it
+            # wrote (its index): wait for that, so what is on the file is all there will be.
+            self._thread.join(timeout_s)
+            return False
         self._flushed.clear()
         self._queue.put(_FLUSH)
         return self._flushed.wait(timeout_s)
