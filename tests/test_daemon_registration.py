@@ -4,6 +4,7 @@ a degree off, judged against the simulated world's true geometry."""
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 import json
 import logging
@@ -288,6 +289,42 @@ async def test_a_registration_that_could_not_return_where_it_started_does_not_st
         assert reply.status_code == 409 and "the pose to return to" in reply.text, reply.text
         assert station.registration.state == "none" and station.workflow.busy is None
         assert station.arm_goal is None and station.stopped
+
+
+@pytest.mark.asyncio
+async def test_a_frame_localized_as_a_registration_starts_leaves_no_estimate(
+    tmp_path: Path,
+) -> None:
+    # The localization task set the estimate it had awaited without looking again: a frame
+    # in the worker when the registration cleared the estimate (the capsule taken away)
+    # put a capsule back for the whole registration.
+    async with running(config(tmp_path)) as (client, station):
+        assert (await client.post("/api/lease", headers=OPERATOR)).status_code == 200
+        assert (await act(client, "calibrate")).status_code == 200
+        await until(lambda: station.estimate is not None, 10.0, "an estimate")
+        localize = station.compute.localize
+        entered, release, returned = asyncio.Event(), asyncio.Event(), asyncio.Event()
+
+        async def held(op: str, *args: Any) -> Any:
+            result = await localize(op, *args)
+            if op == "update" and not returned.is_set():
+                entered.set()
+                await release.wait()
+                returned.set()
+            return result
+
+        station.compute.localize = held  # type: ignore[method-assign]
+        await asyncio.wait_for(entered.wait(), 5.0)
+        reply = await act(
+            client, "register", {"patient_and_capsule_away": True, "heights_m": HEIGHTS_M}
+        )
+        assert reply.status_code == 200, reply.text
+        assert station.estimate is None
+        release.set()
+        await asyncio.wait_for(returned.wait(), 5.0)
+        await asyncio.sleep(0.1)  # the task has handled what it got
+        assert station.estimate is None
+        assert (await client.post("/api/estop", headers=OPERATOR)).status_code == 200
 
 
 @pytest.mark.asyncio

@@ -579,6 +579,10 @@ class Station:
                     )
                 continue
             failing = 0
+            if self.workflow.busy == "register" or not self.tracker_ready:
+                # Begun before a registration took the capsule away (or the track was reset):
+                # an estimate of a capsule no longer there.
+                continue
             now = self.clock.now()
             stats.record(now, max(0.0, now - frame.t_s))
             stats.missed = self.frames.dropped
