@@ -23,8 +23,9 @@ The workflow of the paper (§II-A), composed of the algorithms and nothing else:
 
 The Navigator is clock-agnostic: the caller passes the time to every call and steps it at the
 control rate with the newest localization estimate; it returns the actuator command (or
-``None``: hold — send nothing, the arm stays and the motor keeps its set-point). It never sees
-the true pose: its per-goal results are estimates (the evaluation scores the truth).
+``None``: hold — no new pose, the arm stays and the motor keeps its angle; a caller whose
+motor turns at a speed (CRMA) brings it to rest, as the daemon and the lock-step station do).
+It never sees the true pose: its per-goal results are estimates (the evaluation scores the truth).
 """
 
 from __future__ import annotations

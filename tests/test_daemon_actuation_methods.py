@@ -80,6 +80,42 @@ async def test_a_paused_crma_insertion_stops_the_spinning_magnet(tmp_path: Path)
 
 
 @pytest.mark.asyncio
+@pytest.mark.parametrize("hold", ["no estimate", "a refused target"])
+async def test_a_crma_hold_stops_the_spinning_magnet(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, hold: str
+) -> None:
+    # A hold sends nothing and leaves the motor on its set-point: for CRMA a speed, so the
+    # magnet spun on and the capsule rolled forward with nothing watching where it went.
+    async with running(config(tmp_path, navigation={"actuation": "crma"})) as (client, station):
+        await start_inserting(client, station)
+        world = station.devices.sim.world  # type: ignore[union-attr]
+        await until(lambda: world.motor.mode == "speed", 5.0, "the magnet spinning")
+        await until(lambda: abs(world.motor.speed_rad_s) > 5.0, 5.0, "the magnet at speed")
+        if hold == "no estimate":
+            monkeypatch.setattr(station, "_usable_estimate", lambda: None)
+        else:
+            check = station.supervisor.check_target
+
+            def refused(center: object, flange: object, capsule: object) -> str | None:
+                # The Navigator's targets (checked with the capsule) only, not the setpoints
+                # streamed on the way to the last accepted one.
+                if capsule is None:
+                    return check(center, flange, capsule)  # type: ignore[arg-type]
+                return "outside the test's box"
+
+            monkeypatch.setattr(station.supervisor, "check_target", refused)
+        await until(lambda: abs(world.motor.speed_rad_s) < 0.01, 2.0, "the magnet at rest")
+        _, angles = await _watch_motor(station, 1.0)
+        assert max(angles) - min(angles) < math.radians(2.0)
+        assert station.workflow.state == "insertion" and station.workflow.latch is None
+        if hold == "a refused target":
+            assert (station.hold_reason or "").startswith("safety: outside the test's box")
+        monkeypatch.undo()
+        # The hold over, the magnet spins again.
+        await until(lambda: abs(world.motor.speed_rad_s) > 5.0, 5.0, "the magnet spinning again")
+
+
+@pytest.mark.asyncio
 async def test_a_simulated_capsule_set_apart_from_the_method_is_kept(tmp_path: Path) -> None:
     cfg = config(tmp_path, navigation={"actuation": "crma"}, simulation={"actuation": "rrma"})
     async with running(cfg) as (_, station):

@@ -247,3 +247,34 @@ def test_parallel_runs_come_back_in_the_jobs_order_with_the_serial_results() -> 
         ("pvc-straight", 5),
     ]
     assert parallel == serial
+
+
+def test_the_lock_step_station_brings_a_spinning_magnet_to_rest_on_a_hold() -> None:
+    # As the daemon does: a hold leaves an angle where it is, but a CRMA speed used to spin
+    # on through it, rolling the capsule on with no estimate to steer by.
+    from algorithms.navigator import Navigator
+    from server.evaluation.lockstep import LockStepStation
+
+    scenario = load_scenario("pvc-straight")
+    station = LockStepStation(scenario, "crma", seed=0)
+    navigator = Navigator(
+        scenario.tube.sample(0.0).tangent, closed_loop.navigator_config_for("crma")
+    )
+    world = station.world
+    navigator.start_insertion(world.t_s)
+    spinning_until = world.t_s + 1.5
+    speeds: list[float] = []
+
+    def control(t_s: float, estimate: Any, center: np.ndarray) -> Any:
+        speeds.append(world.motor.speed_rad_s)
+        if t_s < spinning_until:
+            return navigator.step(t_s, estimate, center).command
+        return None  # a hold
+
+    station.run(control, lambda: False, spinning_until + 0.5)
+    at_hold = len(speeds) - 10  # the last 0.5 s: 10 control steps
+    assert max(abs(v) for v in speeds[:at_hold]) > 5.0  # it was spinning (1 Hz: 6.3 rad/s)
+    assert abs(world.motor.speed_rad_s) < 0.01
+    s = world.capsule.s_m
+    station.run(control, lambda: False, world.t_s + 0.5)
+    assert abs(world.capsule.s_m - s) < 0.3e-3

@@ -212,6 +212,9 @@ class Station:
         self.motor_state: RotatorState | None = None
         self.arm_goal: ArmTarget | None = None
         self.motor_pending: MotorTarget | None = None
+        self.motor_spin_rad_s = 0.0
+        """The speed the motor was last told to turn at (CRMA's speed mode), rad/s; 0 after a
+        position command."""
         self.stopped = True
         """No motion commands reach the devices (before the first command, after a stop)."""
         self.results_stored_before = 0
@@ -708,8 +711,11 @@ class Station:
             # The insertion so far is what a path is made from: stored as it goes, a crash
             # or a dead worker leaves an examination that can still have its path.
             await self._save_async()
-        if command is None or self.workflow.latch is not None or self.command_epoch != epoch:
+        if self.workflow.latch is not None or self.command_epoch != epoch:
             # An abort, pause or stop came while this step was computing: it stands.
+            return
+        if command is None:
+            self._hold_motor()
             return
         broken = _non_finite_part(command)
         if broken is not None:
@@ -754,8 +760,16 @@ class Station:
             now,
         )
 
+    def _hold_motor(self) -> None:
+        """A hold keeps the arm where it is and the motor on its last set-point: an angle
+        (RRMA, DMA) holds still, but a speed (CRMA) would spin the magnet on and roll the
+        capsule forward with nothing watching it. That one becomes a speed of 0."""
+        if self.motor_spin_rad_s != 0.0:
+            self.motor_pending = MotorTarget("speed", 0.0, self.mapping.max_motor_speed_rad_s)
+
     def _reject(self, step: NavigatorStep, reason: str) -> None:
         self.hold_reason = f"safety: {reason}"
+        self._hold_motor()
         command = step.command
         self.record(
             "/actuator/command",
@@ -890,6 +904,7 @@ class Station:
                 await rotator.command_speed(pending.value)
             else:
                 await rotator.command_position(pending.value, pending.max_speed_rad_s)
+            self.motor_spin_rad_s = pending.value if pending.mode == "speed" else 0.0
         except DriverError as error:
             self.watch.motor_error = str(error)  # the supervisor's stop: the motor is lost
             raise

@@ -8,8 +8,9 @@ command goes to the simulated arm (``servoL`` to the flange pose) and motor. The
 pose, only for scoring, is read from the world's own history of physics steps.
 
 While the tracker has no fresh estimate no command is sent (the controller gets ``None``'s
-estimate status and holds): the arm stays and the motor keeps its last set-point, the safe
-behaviour of a station that does not know where the capsule is.
+estimate status and holds): the arm stays and the motor keeps its last angle, the safe
+behaviour of a station that does not know where the capsule is; a motor turning on at a speed
+(CRMA) is brought to rest, as the daemon does (``Station._hold_motor``).
 
 A station can be copied (:func:`copy.deepcopy`) between phases, so several withdrawal
 methods start from the same insertion.
@@ -53,6 +54,7 @@ class _ActuatorLink:
         self._mapping = ActuatorMapping(
             world.kinematics, math.radians(world.motor_params.max_speed_dps)
         )
+        self._spin_rad_s = 0.0  # the speed last commanded (speed mode), rad/s
 
     def send(self, command: ActuatorCommand) -> None:
         world = self.world
@@ -68,6 +70,13 @@ class _ActuatorLink:
             world.motor.command_speed(motor.value)
         else:
             world.motor.command_position(motor.value, motor.max_speed_rad_s)
+        self._spin_rad_s = motor.value if motor.mode == "speed" else 0.0
+
+    def hold(self) -> None:
+        """No command: the arm stays, the motor keeps its angle (a speed becomes 0)."""
+        if self._spin_rad_s != 0.0:
+            self.world.motor.command_speed(0.0)
+            self._spin_rad_s = 0.0
 
 
 class LockStepStation:
@@ -159,6 +168,8 @@ class LockStepStation:
                 command = controller(world.t_s, fresh, np.asarray(reported, dtype=float))
                 if command is not None:
                     self._link.send(command)
+                else:
+                    self._link.hold()
             new_frames = world.advance_to(world.t_s + world.dt_s)
             self._record()
             for frame in new_frames:
