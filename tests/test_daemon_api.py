@@ -321,7 +321,7 @@ async def test_downloading_the_live_recording_does_not_hold_the_event_loop(
         flush = recorder.flush
 
         def slow_flush(timeout_s: float = 2.0) -> bool:
-            time.sleep(0.5)  # a writer behind a slow disk
+            time.sleep(1.0)  # a writer behind a slow disk
             return flush(timeout_s)
 
         monkeypatch.setattr(recorder, "flush", slow_flush)
@@ -329,8 +329,9 @@ async def test_downloading_the_live_recording_does_not_hold_the_event_loop(
             reply = await client.get(f"/api/examinations/{exam}/recording", headers=OPERATOR)
         assert reply.status_code == 200
         assert int(reply.headers["content-length"]) == len(reply.content) > 0
-        # The flush and the read ran beside the loop, not on it (0.5 s and more, before).
-        assert gaps and max(gaps) < 0.25, gaps  # no tick at all: the loop was held
+        # The flush and the read ran beside the loop, not on it (1 s and more, before): a
+        # gap of half the flush is a held loop, not a busy machine's scheduling.
+        assert gaps and max(gaps) < 0.5, gaps  # no tick at all: the loop was held
         part = tmp_path / "part.mcap"
         part.write_bytes(reply.content)
         topics = {m.topic for m in read_recording(part)}

@@ -171,11 +171,17 @@ def _why_no_command(station: Station) -> str:
 @contextlib.asynccontextmanager
 async def loop_gaps(period_s: float = 0.01) -> AsyncIterator[list[float]]:
     """The gaps (real s) between the wake-ups of a task that sleeps ``period_s`` at a time,
-    while the block runs: how long the event loop was held."""
+    while the block runs: how long the event loop was held. The ticker has started before the
+    block runs, and the gap still open when it ends is counted: a block that holds the loop
+    from its first line to its last leaves one gap as long as itself, not none."""
     gaps: list[float] = []
+    last = time.perf_counter()
+    started = asyncio.Event()
 
     async def tick() -> None:
+        nonlocal last
         last = time.perf_counter()
+        started.set()
         while True:
             await asyncio.sleep(period_s)
             now = time.perf_counter()
@@ -183,7 +189,9 @@ async def loop_gaps(period_s: float = 0.01) -> AsyncIterator[list[float]]:
             last = now
 
     ticker = asyncio.create_task(tick())
+    await started.wait()
     try:
         yield gaps
     finally:
         ticker.cancel()
+        gaps.append(time.perf_counter() - last)
