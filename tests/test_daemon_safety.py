@@ -56,7 +56,13 @@ FAULTS = [
 async def test_each_watchdog_ends_in_a_safe_stop_with_nothing_lost(
     tmp_path: Path, fault: str, words: str, on_bus: bool
 ) -> None:
-    cfg = config(tmp_path, rotator=BUS_ROTATOR) if on_bus else config(tmp_path)
+    # The writer's own periodic flush out of the way: only the stop's flush puts it on disk.
+    slow = {"flush_s": 10.0}
+    cfg = (
+        config(tmp_path, rotator=BUS_ROTATOR, storage=slow)
+        if on_bus
+        else config(tmp_path, storage=slow)
+    )
     async with running(cfg) as (client, station):
         await client.post("/api/lease", headers=OPERATOR)
         assert (await act(client, "calibrate")).status_code == 200
@@ -515,10 +521,22 @@ async def test_the_same_estop_twice_stops_twice_and_is_announced_once(tmp_path: 
             original(name, message, level, **extra)
 
         station.event = counting  # type: ignore[method-assign]
+        stops: list[str] = []
+        for name, device in (("rotator", station.devices.rotator), ("arm", station.devices.arm)):
+
+            def wrap(name: str = name, stop: Any = device.stop) -> Any:
+                async def counted() -> None:
+                    stops.append(name)
+                    await stop()
+
+                return counted
+
+            device.stop = wrap()  # type: ignore[method-assign]
         for _ in range(2):
             reply = await client.post("/api/estop", headers=OPERATOR)
             assert reply.status_code == 200, reply.text
         assert station.safe_stops_completed == 2  # both carried out
+        assert sorted(stops) == ["arm", "arm", "rotator", "rotator"], stops
         assert announced.count("estop: e-stop by operator") == 1, announced
         reply = await client.post("/api/estop", headers=OBSERVER)  # someone else's: its own
         assert reply.status_code == 200, reply.text
@@ -544,6 +562,16 @@ async def test_a_streamed_setpoint_below_the_patient_plane_is_refused(tmp_path: 
         ).center_m - np.array([0.0, 0.0, 0.2])
         assert below[2] < floor
         reference = station.arm_state.tcp_rotation_base
+        sent: list[float] = []
+        servo = station.devices.arm.servo_l
+
+        async def watched(position: Any, rotation: Any) -> None:
+            assert station.motor_state is not None
+            flange = station.mapping.pose(position, rotation, station.motor_state.angle_rad)
+            sent.append(float(flange.center_m[2]))
+            await servo(position, rotation)
+
+        station.devices.arm.servo_l = watched  # type: ignore[method-assign,assignment]
         station.arm_goal = station.mapping.arm_target(below, np.array([1.0, 0.0, 0.0]), reference)
         station.stopped = False
         await until(lambda: station.workflow.latch is not None, 5.0, "the refusal")
@@ -557,6 +585,7 @@ async def test_a_streamed_setpoint_below_the_patient_plane_is_refused(tmp_path: 
             state.tcp_position_base_m, state.tcp_rotation_base, station.motor_state.angle_rad
         ).center_m
         assert centre[2] > floor - 0.003
+        assert sent and min(sent) >= floor, (min(sent) - floor, len(sent))
 
 
 def test_missed_control_deadlines_on_a_fast_simulated_clock_say_so() -> None:
@@ -570,3 +599,18 @@ def test_missed_control_deadlines_on_a_fast_simulated_clock_say_so() -> None:
         verdict = sup.watch(1.0, inputs, moving=True)
         assert verdict.level == "stop" and "missed 5 deadlines in a row" in verdict.reason
         assert ("3 x real time" in verdict.reason and "--pace" in verdict.reason) is hinted
+
+
+@pytest.mark.asyncio
+async def test_a_long_latch_is_not_a_stall_after_the_acknowledgement(tmp_path: Path) -> None:
+    # The watchdog notes its ticks while latched (it judges nothing then): a latch longer
+    # than the stall limit, acknowledged, must not be taken for a host that was away.
+    cfg = config(tmp_path)
+    async with running(cfg) as (client, station):
+        await start_inserting(client, station)
+        assert (await client.post("/api/estop", headers=OPERATOR)).status_code == 200
+        await asyncio.sleep(1.5 * cfg.safety.max_host_stall_s / PACE)
+        assert (await act(client, "acknowledge")).status_code == 200
+        ticks = station.loops["safety"].stats.ticks
+        await until(lambda: station.loops["safety"].stats.ticks > ticks + 5, 5.0, "watchdog ticks")
+        assert station.workflow.latch is None, station.workflow.latch
