@@ -447,6 +447,13 @@ def check_physics(params: PhysicsParams) -> None:
         raise ValueError(
             f"physics.twist_transfer: expected a fraction in [0, 1), got {p.twist_transfer}"
         )
+    if p.peristalsis_duration_s >= 60.0 / p.peristalsis_rate_per_min:
+        # Pulses that do not overlap cannot come more often than one per pulse length.
+        raise ValueError(
+            "physics.peristalsis_duration_s: expected less than the mean interval "
+            f"60/peristalsis_rate_per_min = {60.0 / p.peristalsis_rate_per_min:g} s, "
+            f"got {p.peristalsis_duration_s}"
+        )
     forces = p.peristalsis_force_mN
     if len(forces) != 2 or forces[0] > forces[1]:
         raise ValueError(

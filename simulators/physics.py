@@ -132,16 +132,22 @@ def draw_folds(length_m: float, params: PhysicsParams, rng: np.random.Generator)
 
 
 class PeristalsisSource:
-    """Peristaltic pulses: Poisson arrivals, half-sine pushes toward the start of the lumen.
+    """Peristaltic pulses: half-sine pushes toward the start of the lumen, arriving at
+    ``peristalsis_rate_per_min`` on average.
 
-    In the colon, peristalsis carries content toward the anus, where insertion starts, so the
-    pulses oppose insertion [A]. Rate, amplitudes and duration are in :class:`PhysicsParams`.
+    Pulses do not overlap: each is followed by an exponential pause of mean 1/rate − duration
+    (a Poisson process with a dead time of one pulse), so the mean interval between their
+    starts is 1/rate. In the colon, peristalsis carries content toward the anus, where
+    insertion starts, so the pulses oppose insertion [A]. Rate, amplitudes and duration are in
+    :class:`PhysicsParams`.
     """
 
     def __init__(self, params: PhysicsParams, rng: np.random.Generator) -> None:
         self._rate_hz = params.peristalsis_rate_per_min / 60.0
         self._low_N, self._high_N = (f * 1e-3 for f in params.peristalsis_force_mN)
         self._duration_s = params.peristalsis_duration_s
+        # check_physics keeps the pulse shorter than the mean interval.
+        self._pause_s = 1.0 / self._rate_hz - self._duration_s if self._rate_hz > 0 else math.inf
         self._rng = rng
         self._next_s = (
             float(rng.exponential(1.0 / self._rate_hz)) if self._rate_hz > 0 else math.inf
@@ -154,7 +160,7 @@ class PeristalsisSource:
         if t_s >= self._next_s:
             self._start_s = self._next_s
             self._amplitude_N = float(self._rng.uniform(self._low_N, self._high_N))
-            self._next_s += self._duration_s + float(self._rng.exponential(1.0 / self._rate_hz))
+            self._next_s += self._duration_s + float(self._rng.exponential(self._pause_s))
         phase = (t_s - self._start_s) / self._duration_s
         if 0.0 <= phase <= 1.0:
             return -self._amplitude_N * math.sin(math.pi * phase)

@@ -294,6 +294,74 @@ def test_ends_when_the_recording_starts_and_stops_moving() -> None:
     assert float(d.max()) < TRACK_MAX_TOL_M
 
 
+def test_an_end_reached_moving_is_the_line_fit_not_the_first_bin() -> None:
+    """Coarse 1 s bins at a steady 2.5 mm/s: the first bin's mean lies v·0.49 s ≈ 1.2 mm
+    inside the path, the intercept of the line fitted to the first 2 s (100 samples) at the
+    recording's first instant. With 0.1 mm of noise that intercept is good to 2σ/√100 = 0.02
+    mm per axis, under 0.15 mm at 4σ in 3-D; the track is straight, so the fit has no bias."""
+    rng = np.random.default_rng(12)
+    t = np.arange(0.0, 40.0, 1.0 / RATE_HZ)
+    speed = 2.5e-3
+    true = np.column_stack((-0.05 + speed * t, np.zeros_like(t), np.full_like(t, 0.1)))
+    positions = true + rng.normal(0.0, 0.1e-3, true.shape)
+    velocities = np.tile([speed, 0.0, 0.0], (len(t), 1)) + rng.normal(0.0, 0.1e-3, true.shape)
+    path = generate_path(t, positions, velocities, PathConfig(downsample_hz=1.0))
+    assert np.linalg.norm(path.point(0.0) - true[0]) < 0.15e-3
+    assert np.linalg.norm(path.point(1.0) - true[-1]) < 0.15e-3
+
+
+def _rocking_insertion(seed: int, amplitude_m: float) -> Insertion:
+    """An insertion that rocks back and forth along SHORT by ±amplitude at 0.2 Hz while it
+    advances at 1 mm/s: its travel, counted out and back, makes K too large for the track."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, SHORT.length / 1e-3 + 10.0, 1.0 / RATE_HZ)
+    omega = 2.0 * np.pi * 0.2
+    ell = np.clip(1e-3 * t + amplitude_m * np.sin(omega * t), 0.0, SHORT.length)
+    speed = 1e-3 + amplitude_m * omega * np.cos(omega * t)
+    h = 1e-5
+    ahead, behind = np.clip(ell + h, 0, SHORT.length), np.clip(ell - h, 0, SHORT.length)
+    direction = (SHORT.track(ahead) - SHORT.track(behind)) / (ahead - behind)[:, None]
+    return Insertion(
+        t_s=t,
+        positions_m=SHORT.track(ell) + rng.normal(0.0, NOISE_M, (len(t), 3)),
+        velocities_m_s=direction * speed[:, None],
+    )
+
+
+@pytest.mark.parametrize("amplitude_m", [4e-3, 6e-3])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_crowded_components_are_merged_and_none_crowds_an_end(
+    seed: int, amplitude_m: float
+) -> None:
+    """Components that land on top of each other are merged, and those next to an end point
+    dropped, so no span of the spline is shorter than half a spacing. Knot errors δ ≤ 0.5 mm
+    then bend it by at most 6δ/(h/2)² beyond the track, four times the bound for spans of a
+    full spacing; knots a millimetre apart would kink it by hundreds of 1/m."""
+    ins = _rocking_insertion(seed, amplitude_m)
+    path = generate_path(ins.t_s, ins.positions_m, ins.velocities_m_s)
+    spans = np.linalg.norm(np.diff(path.knots_m, axis=0), axis=1)
+    assert spans.min() >= 0.5 * SPACING_M
+    track = dense(SHORT.track, SHORT.length)
+    assert float(distances(path.sample(601), track).max()) < TRACK_MAX_TOL_M
+    step = 0.5e-3
+    track_kappa = curvature(track[:: round(step / 5e-5)]).max()
+    path_kappa = curvature(path.sample(math.ceil(path.length_m / step) + 1)).max()
+    assert path_kappa < track_kappa + 4.0 * CURVATURE_EXCESS_TOL
+
+
+def test_a_brief_localizer_glitch_does_not_pull_the_path() -> None:
+    """0.2 s of positions 40 mm off the track (10 samples, 2–3 bins) while moving: EM may give
+    them a component of their own, but with fewer than 3 members it is fitted to outliers
+    and dropped; kept, it would pull the spline out to them."""
+    ins = insertion(S_BEND, seed=0)
+    positions = ins.positions_m.copy()
+    glitch = int(50.0 * RATE_HZ)  # t = 50 s: moving, between the stalls
+    positions[glitch : glitch + 10] += [0.0, 0.0, 0.04]
+    path = generate_path(ins.t_s, positions, ins.velocities_m_s)
+    d = distances(path.sample(601), dense(S_BEND.track, S_BEND.length))
+    assert float(d.max()) < TRACK_MAX_TOL_M
+
+
 def test_stalled_samples_do_not_shape_the_path() -> None:
     # While stalled for 40 s (400 bins, against ~50 per component), the recorded positions
     # sit 5 mm off the track. Dropped as stalled, they cannot pull a knot; kept, they would

@@ -130,13 +130,59 @@ def _drive_by_field(
 ) -> list[float]:
     """Turn the moment of an actuator 15 cm above the capsule about the tube axis (x) by
     ``angle_of_t``; return the capsule's roll angle at every step."""
+    return _record_in_field(cap, angle_of_t, seconds, dt)["roll"].tolist()
+
+
+def _actuator_moment(angle: float) -> np.ndarray:
+    return ACTUATOR_MOMENT_AM2 * np.array([0.0, math.cos(angle), math.sin(angle)])
+
+
+ACTUATOR_MOMENT_AM2 = 67.7
+
+
+def _record_in_field(
+    cap: CapsulePhysics, angle_of_t: Callable[[float], float], seconds: float, dt: float
+) -> dict[str, np.ndarray]:
+    """:func:`_drive_by_field`, recording per step the pose the step acted on, the actuator's
+    moment, the roll, the roll rate, the wall load and the reported magnetic axial torque."""
     center = cap.state().position + np.array([0.0, 0.0, 0.15])
-    rolls = []
+    rows: dict[str, list[object]] = {
+        k: [] for k in ("pose", "moment", "roll", "rate", "load", "torque")
+    }
     for k in range(int(seconds / dt)):
-        angle = angle_of_t(k * dt)
-        cap.step(dt, center, 67.7 * np.array([0.0, math.cos(angle), math.sin(angle)]))
-        rolls.append(cap.roll_rad)
-    return rolls
+        moment = _actuator_moment(angle_of_t(k * dt))
+        cap.step(dt, center, moment)
+        rows["pose"].append(cap.pose_floats)
+        rows["moment"].append(moment)
+        rows["roll"].append(cap.roll_rad)
+        rows["rate"].append(cap.roll_rate_rad_s)
+        rows["load"].append(cap.contact.wall_load_N)
+        rows["torque"].append(cap.contact.magnetic_axial_torque_Nm)
+    out = {k: np.array(v, dtype=float) for k, v in rows.items()}
+    out["center"] = center
+    return out
+
+
+def _magpylib_field(center: np.ndarray, moments: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """The field of the actuator sphere (magpylib, exact) with ``moments[i]`` at ``points[i]``:
+    B is linear in the moment, so three unit-moment spheres give every step's field."""
+    import magpylib as magpy
+
+    from algorithms.constants import MU0
+
+    params = PhysicsParams()
+    diameter = params.actuator_diameter_mm * 1e-3
+    volume = math.pi * diameter**3 / 6.0
+    per_axis = [
+        magpy.getB(
+            magpy.magnet.Sphere(
+                position=center, diameter=diameter, polarization=MU0 * np.eye(3)[i] / volume
+            ),
+            points,
+        )
+        for i in range(3)
+    ]
+    return np.asarray(sum(moments[:, i : i + 1] * per_axis[i] for i in range(3)), dtype=float)
 
 
 def _mean_roll_rate(
@@ -170,7 +216,77 @@ def test_capsule_follows_a_slow_field_and_falls_out_of_step_when_it_turns_too_fa
     assert abs(fast_rate) < 0.5 * 2.0 * math.pi * fast
 
 
-def test_threaded_capsule_screws_forward_and_a_smooth_one_does_not() -> None:
+def test_a_capsule_in_step_points_its_moment_along_the_field_with_the_torque_of_m_cross_b() -> None:
+    """Rolling at the mean rate is not enough: a capsule locked antiparallel to the field
+    rolls at the same rate. In step, the moment leads B_⊥ only by the lag δ whose torque
+    |m_c||B_⊥| sin δ holds the resisting torques, and the torque the contact reports is
+    (m_c × B)·axis of magpylib's field at the pose the step acted on."""
+    params = dataclasses.replace(
+        physics_for_material("colon"), twist_transfer=0.0, tissue_hoop_stiffness_N_per_m=0.0
+    )
+    dt, settle = 0.0005, 1.0
+    run = _record_in_field(_physics(params), lambda t: 2.0 * math.pi * t, 2.0, dt)
+    pose = run["pose"]
+    position, axis, moment_dir = pose[:, 0:3], pose[:, 3:6], pose[:, 6:9]
+    field = _magpylib_field(run["center"], run["moment"], position)
+    m_c = params.capsule_moment_Am2
+    expected_torque = m_c * np.einsum("ij,ij->i", np.cross(moment_dir, field), axis)
+    # magpylib's sphere is exactly a dipole outside it: agreement to floating point.
+    np.testing.assert_allclose(
+        run["torque"], expected_torque, rtol=1e-9, atol=1e-12 * np.abs(expected_torque).max()
+    )
+
+    settled = slice(int(settle / dt), None)
+    b_perp = field - np.einsum("ij,ij->i", field, axis)[:, None] * axis
+    b_perp_norm = np.linalg.norm(b_perp, axis=1)
+    cos_lag = np.einsum("ij,ij->i", moment_dir, b_perp) / b_perp_norm
+    # What the lag must supply: roll damping, sliding friction at the wall, and the inertia
+    # (the implicit step's own change of rate).
+    rate = run["rate"]
+    accel = np.diff(rate, prepend=rate[0]) / dt
+    resisting = (
+        params.roll_damping_Nms * np.abs(rate)
+        + params.friction_coefficient * run["load"] * params.capsule_radius_mm * 1e-3
+        + params.roll_inertia_kgm2 * np.abs(accel)
+    )
+    sin_lag = resisting / (m_c * b_perp_norm)
+    assert np.all(sin_lag[settled] < 0.5)  # the slow field is far from step-out
+    # The step takes the magnetic torque implicitly, at its end: a roll of |ω|·dt after the
+    # pose it acted on, so that much more lag at this pose.
+    lag_max = np.arcsin(sin_lag) + np.abs(rate) * dt
+    assert np.all(cos_lag[settled] >= np.cos(lag_max[settled]) - 1e-9)
+
+
+def _thread_steady_state(params: PhysicsParams, torque_Nm: float) -> tuple[float, float]:
+    """The steady (v, ω) of a threaded capsule spun by ``torque_Nm`` in the dry tube, from the
+    documented laws solved by a root finder: the thread pushes with c·N·tanh(σ/v_slip) on the
+    screw slip σ = pitch/2π·ω − v (its reaction on the roll is −pitch/2π times that); Coulomb
+    friction µN opposes the slip (v, ωR); roll damping c_r·ω."""
+    from scipy.optimize import root
+
+    n = _weight(params)
+    mu_n = params.friction_coefficient * n
+    lead = params.thread_pitch_mm * 1e-3 / (2.0 * math.pi)
+    radius = params.capsule_radius_mm * 1e-3
+    v_slip = params.thread_slip_speed_mm_s * 1e-3
+
+    def residual(x: np.ndarray) -> list[float]:
+        v, w = float(x[0]), float(x[1])
+        thrust = params.thread_traction_coefficient * n * math.tanh((lead * w - v) / v_slip)
+        slip = math.hypot(v, w * radius)
+        return [
+            thrust - mu_n * v / slip,
+            torque_Nm - params.roll_damping_Nms * w - lead * thrust - mu_n * radius**2 * w / slip,
+        ]
+
+    solution = root(residual, x0=[1e-3, torque_Nm / params.roll_damping_Nms])
+    assert solution.success
+    # Residuals in N and N·m against loads of ~5 mN and ~0.3 mN·m.
+    assert np.all(np.abs(solution.fun) < 1e-12)
+    return float(solution.x[0]), float(solution.x[1])
+
+
+def test_threaded_capsule_screws_forward_at_the_speed_its_traction_law_gives() -> None:
     params = _dry(friction_coefficient=0.05, roll_damping_Nms=1e-5)
     torque = 3e-4
     results = {}
@@ -181,9 +297,12 @@ def test_threaded_capsule_screws_forward_and_a_smooth_one_does_not() -> None:
         results[threaded] = (cap.speed_m_s, cap.roll_rate_rad_s)
     assert results[False][0] == pytest.approx(0.0, abs=1e-9)
     v, w = results[True]
-    screw_speed = w * params.thread_pitch_mm * 1e-3 / (2.0 * math.pi)
-    # The thread pushes until the friction it meets balances it: forward, below screw speed.
-    assert 0.3 * screw_speed < v < screw_speed
+    v_ref, w_ref = _thread_steady_state(params, torque)
+    assert 0.0 < v_ref < w_ref * params.thread_pitch_mm * 1e-3 / (2.0 * math.pi)
+    # The implicit step's fixed point is the model's steady state; after 1 s, some 25 time
+    # constants of the roll (J/c_r ≈ 40 ms), what is left of the transient is < 1e-6.
+    assert v == pytest.approx(v_ref, rel=1e-4)
+    assert w == pytest.approx(w_ref, rel=1e-4)
 
 
 def test_continuous_rotation_winds_tissue_while_reciprocal_rotation_does_not() -> None:
@@ -257,3 +376,151 @@ def test_specimens_vary_per_seed_with_the_configured_spread() -> None:
         )
         <= 0.9
     )
+
+
+def test_a_gentle_bend_fades_its_load_in_smoothly() -> None:
+    """Past the contact the load is k·(i − w/2) (the tight branch); below the transition width
+    w it is the quadratic that meets it with a continuous value and slope and starts from zero
+    load and slope at first contact: k·i²/(2w), never negative."""
+    params = _dry()
+    cap = _physics(params)
+    k, w = params.bend_stiffness_N_per_m, params.bend_transition_mm * 1e-3
+    clearance, length = 0.003, params.capsule_length_mm * 1e-3
+
+    def load(interference: float) -> float:
+        # The sagitta L²κ/8 exceeds the clearance by ``interference`` at this curvature.
+        return cap.bend_load_N(8.0 * (clearance + interference) / length**2, clearance)
+
+    for fraction in (0.1, 0.25, 0.5, 0.75, 0.99):
+        i = fraction * w
+        assert load(i) == pytest.approx(k * i * i / (2.0 * w), rel=1e-9)
+    h = 1e-3 * w  # one-sided differences: slope errors of k·h/(2w)
+    assert load(0.0) == 0.0
+    assert load(h) / h == pytest.approx(0.0, abs=k * h / w)
+    slope_below = (load(w) - load(w - h)) / h
+    slope_above = (load(w + h) - load(w)) / h
+    assert slope_below == pytest.approx(k, rel=1e-3)
+    assert slope_above == pytest.approx(k, rel=1e-9)
+
+
+def test_the_capsule_stops_against_the_closed_ends_of_the_tube() -> None:
+    params = _dry()
+    push = 3.0 * params.friction_coefficient * _weight(params)
+    length = STRAIGHT.length_m
+    for s0, direction, end in ((length - 1e-3, 1.0, length), (1e-3, -1.0, 0.0)):
+        cap = _physics(params, s0=s0)
+        # Unopposed, the net push would carry it 0.5·a·t² ≈ 2 m in 1 s, far past the end.
+        for _ in range(500):
+            cap.step(0.002, None, None, extra_force_N=np.array([direction * push, 0.0, 0.0]))
+            assert 0.0 <= cap.s_m <= length
+        assert cap.s_m == end
+        assert cap.speed_m_s == 0.0
+        np.testing.assert_allclose(
+            cap.state().position[0], STRAIGHT.sample(end).point[0], atol=1e-12
+        )
+
+
+def _colon_in_wide_tube(**changes: object) -> CapsulePhysics:
+    """The colon's tissue (transfer, relaxation, twist load) without hoop load or folds."""
+    params = dataclasses.replace(
+        physics_for_material("colon"),
+        tissue_hoop_stiffness_N_per_m=0.0,
+        fold_load_N=0.0,
+        **changes,  # type: ignore[arg-type]
+    )
+    return _physics(params)
+
+
+def test_wound_in_twist_adds_its_load_to_the_wall_load() -> None:
+    for twist in (1.5, -2.5):
+        cap = _colon_in_wide_tube()
+        p = cap.params
+        cap.twist_rad = twist
+        cap.step(0.002, None, None)
+        buoyancy = p.buoyancy_fraction * 1000.0 * p.capsule_volume_m3
+        net_weight = (p.capsule_mass_g * 1e-3 - buoyancy) * GRAVITY_M_S2
+        assert cap.contact.wall_load_N == pytest.approx(
+            net_weight + p.twist_load_N_per_rad * abs(twist), rel=1e-9
+        )
+
+
+def test_held_still_the_twisted_tissue_relaxes_with_its_time_constant() -> None:
+    """dθ/dt = transfer·ω − θ/τ: with the capsule's roll held by a static field, the twist
+    decays as θ0·e^(−t/τ). What the capsule still rolls winds in at most 2·transfer·max|Δφ|
+    (θ0·e^(−t/τ) + transfer·∫e^(−(t−s)/τ) ω ds, integrated by parts); the explicit Euler
+    update adds a relative n·(dt/τ)²/2 = 1e-3."""
+    tau, dt = 2.0, 0.002
+    cap = _colon_in_wide_tube(twist_relax_s=tau)
+    center = cap.state().position + np.array([0.0, 0.0, 0.15])
+    hold = _actuator_moment(0.0)
+    for _ in range(250):  # let the moment swing onto the field first
+        cap.step(dt, center, hold)
+    theta0 = 3.0
+    cap.twist_rad = theta0
+    roll0 = cap.roll_rad
+    max_roll_change = 0.0
+    n = int(2.0 * tau / dt)
+    for _ in range(n):
+        cap.step(dt, center, hold)
+        max_roll_change = max(max_roll_change, abs(cap.roll_rad - roll0))
+    transfer = cap.params.twist_transfer
+    expected = theta0 * math.exp(-n * dt / tau)
+    tol = 2.0 * transfer * max_roll_change + 0.5 * n * (dt / tau) ** 2 * expected
+    assert max_roll_change < 0.05  # the field does hold it
+    assert cap.twist_rad == pytest.approx(expected, abs=tol)
+
+
+def test_the_tissue_follows_a_share_of_the_roll_until_its_limit_then_the_roll_slips() -> None:
+    """The contact slips by the roll the tissue does not follow, R·((1 − transfer)·ω + θ/τ);
+    at the twist limit, winding further, the tissue slips round and the whole roll slips. The
+    friction on a pushed, spinning capsule takes the slip's axial share µN·v/|slip|."""
+    push = 2e-3
+    for twist_fraction, followed in ((0.0, True), (1.0, False)):
+        cap = _colon_in_wide_tube()
+        p = cap.params
+        cap.twist_rad = twist_fraction * p.twist_limit_rad
+        cap.roll_rate_rad_s = 20.0
+        cap.speed_m_s = 1e-3
+        cap.step(0.002, None, None, extra_force_N=np.array([push, 0.0, 0.0]))
+        assert not cap.contact.sticking
+        transfer = p.twist_transfer if followed else 0.0
+        radius = p.capsule_radius_mm * 1e-3
+        relax = twist_fraction * p.twist_limit_rad / p.twist_relax_s
+        v, w = cap.speed_m_s, cap.roll_rate_rad_s
+        tangential = radius * ((1.0 - transfer) * w + relax)
+        mu_n = p.friction_coefficient * cap.contact.wall_load_N
+        assert -cap.contact.axial_friction_N == pytest.approx(
+            mu_n * v / math.hypot(v, tangential), rel=1e-9
+        )
+
+
+def test_peristalsis_pushes_toward_the_start_at_the_configured_rate() -> None:
+    from simulators.physics import PeristalsisSource
+
+    params = _dry(peristalsis=True)
+    source = PeristalsisSource(params, np.random.default_rng(11))
+    duration_s, dt = 20_000.0, 0.05
+    force = np.array([source.axial_force(k * dt) for k in range(int(duration_s / dt))])
+    # Toward s = 0 (against insertion), never beyond the largest amplitude.
+    assert np.all(force <= 0.0)
+    assert -force.min() <= params.peristalsis_force_mN[1] * 1e-3
+    # A pulse is a half sine: count the runs of rising |F| (one per pulse, even back to back).
+    magnitude = -force
+    rising = magnitude[1:] > magnitude[:-1]
+    pulses = int(np.count_nonzero(rising[1:] & ~rising[:-1])) + int(rising[0])
+    expected = params.peristalsis_rate_per_min / 60.0 * duration_s
+    # Poisson spread √n (pulses that cannot overlap spread less): 4σ.
+    assert abs(pulses - expected) < 4.0 * math.sqrt(expected)
+    # And on the capsule: with no actuator the pulses drive it back toward the start.
+    cap = _physics(_dry(peristalsis=True, friction_coefficient=0.01), s0=0.15)
+    for _ in range(15_000):
+        cap.step(0.004, None, None)
+        assert cap.speed_m_s <= 0.0
+    assert cap.s_m < 0.15
+
+
+def test_pulses_longer_than_their_mean_interval_are_refused() -> None:
+    from simulators.parameters import check_physics
+
+    with pytest.raises(ValueError, match=r"physics\.peristalsis_duration_s"):
+        check_physics(_dry(peristalsis_rate_per_min=20.0, peristalsis_duration_s=3.0))
