@@ -207,12 +207,56 @@ def test_solver_failure_returns_a_flagged_fallback(
     assert not sol.success
     assert sol.status.startswith("fallback")
     assert np.isnan(sol.cost)
-    np.testing.assert_allclose(sol.force_N, [cfg.u_max_N, 0.0, 0.0])
-    assert np.all(np.linalg.norm(sol.forces_N, axis=2) <= cfg.u_max_N * (1 + 1e-12))
+    # The whole plan ramps down: u_max now (200 mN less Δu_max, capped), then Δu_max less
+    # every stage, to zero and no further, along the previous force. (Floating point: the
+    # stages are built by repeated subtraction of 10 mN.)
+    stages = np.arange(cfg.horizon)
+    ramp = np.maximum(min(0.2 - cfg.du_max_N, cfg.u_max_N) - stages * cfg.du_max_N, 0.0)
+    assert ramp[-1] == 0.0  # the horizon is long enough to reach zero
+    expected = ramp[:, None] * np.array([1.0, 0.0, 0.0])
+    for plan in sol.forces_N:
+        np.testing.assert_allclose(plan, expected, rtol=0.0, atol=1e-15)
+    np.testing.assert_allclose(sol.force_N, expected[0], rtol=0.0, atol=1e-15)
     assert capfd.readouterr().out == ""
     # The next, feasible, solve starts afresh and succeeds.
     sol = mpc.solve(path.point(0.0), np.zeros(3), pref, vref, previous_force_N=np.zeros(3))
     assert sol.success
+
+
+class _FailingSolver:
+    """Stands in for a casadi solver that never converges (returns its start, unsuccessful)."""
+
+    def __call__(self, **kwargs: Any) -> dict[str, Any]:
+        x0 = np.asarray(kwargs["x0"], dtype=float)
+        return {"x": x0, "lam_x": np.zeros_like(x0), "lam_g": kwargs["lam_g0"], "f": 0.0}
+
+    def stats(self) -> dict[str, Any]:
+        return {"success": False, "return_status": "Maximum_Iterations_Exceeded", "iter_count": 1}
+
+
+def test_a_solver_that_keeps_failing_brings_the_force_to_rest(
+    mpc: RobustMPC, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Solve after solve failing, each fallback starts from the last one's force: the force on
+    the capsule falls by Δu_max per solve to zero and stays there (it must not hold a push
+    with no solver deciding it)."""
+    cfg = mpc.config
+    monkeypatch.setattr(mpc, "_solver", _FailingSolver())
+    monkeypatch.setattr(mpc, "_rescue", _FailingSolver())
+    path = _line()
+    pref, vref = horizon_reference(path, 0.0, 1.0, cfg.horizon, cfg.dt_s)
+    mpc.reset()
+    start = np.array([0.0, 0.03, -0.04])  # 50 mN, at u_max
+    sol = mpc.solve(path.point(0.0), np.zeros(3), pref, vref, previous_force_N=start)
+    magnitudes = [float(np.linalg.norm(sol.force_N))]
+    for _ in range(9):
+        sol = mpc.solve(path.point(0.0), np.zeros(3), pref, vref)  # its own last force
+        assert not sol.success
+        magnitudes.append(float(np.linalg.norm(sol.force_N)))
+    # 40, 30, 20, 10 mN, then zero (floating point: repeated subtraction of 10 mN).
+    expected = np.maximum(cfg.u_max_N - cfg.du_max_N * np.arange(1, 11), 0.0)
+    np.testing.assert_allclose(magnitudes, expected, rtol=0.0, atol=1e-15)
+    np.testing.assert_array_equal(sol.force_N, np.zeros(3))
 
 
 def test_push_scenarios_branch_the_tree() -> None:

@@ -207,3 +207,50 @@ def test_a_refused_step_changes_nothing(
     np.testing.assert_array_equal(a.command.center_m, b.command.center_m)
     np.testing.assert_array_equal(a.travel_dir, b.travel_dir)
     assert a.lead_angle_rad == b.lead_angle_rad
+
+
+def test_the_governor_lowers_the_lean_above_the_speed_cap_down_to_its_floor() -> None:
+    """The speed cap next to the patient: a capsule running faster than v_max has its lean
+    taken back at the governor's rate each step, down to β_min and never below it (a floor
+    above zero here, so that stopping at zero would not pass for stopping at the floor)."""
+    cfg = PropulsionSettings(min_lead_angle_deg=10.0)
+    ap = AutomaticPropulsion(X, settings=cfg)
+    p = np.array([0.0, 0.0, 0.08])
+    fast = 1.5e-3 * cfg.v_max_mm_s * X  # 15 mm/s along the travel
+    dt = 1.0 / RATE_HZ
+    per_step = cfg.governor_rate_deg_s * dt
+    # (30° − 10°) / 2°/s = 10 s to the floor; 15 s of steps (the capsule moving at that speed).
+    betas = [
+        math.degrees(ap.step(k * dt, p + k * dt * fast, None, X, fast).lead_angle_rad)
+        for k in range(int(15 * RATE_HZ))
+    ]
+    assert betas[0] == pytest.approx(cfg.lead_angle_deg)  # the first step has no time yet
+    expected = np.maximum(
+        cfg.lead_angle_deg - per_step * np.arange(len(betas)), cfg.min_lead_angle_deg
+    )
+    # Floating point: a sum of 375 steps in radians.
+    np.testing.assert_allclose(betas, expected, rtol=0.0, atol=1e-9)
+    assert betas[-1] == pytest.approx(cfg.min_lead_angle_deg, abs=1e-12)
+    assert ap.state == "propel"
+
+
+def test_a_near_vertical_velocity_leans_along_the_travel_not_sideways() -> None:
+    """On a slope (the axis 45° up) a capsule that moves straight up, with a hair of sideways
+    drift in the estimate, is moving along its travel fast enough for the heading to follow
+    the velocity fully: that direction says nothing about where to lean (its horizontal part
+    is the drift, across the lumen), so the actuator leans along the travel."""
+    cfg = PropulsionSettings()
+    axis = np.array([1.0, 0.0, 1.0]) / math.sqrt(2.0)
+    ap = AutomaticPropulsion(axis, settings=cfg)
+    p = np.array([0.0, 0.0, 0.08])
+    # 5 mm/s up: 3.5 mm/s along the travel, above v_ref (full follow), below v_max.
+    velocity = np.array([0.0, 5e-5, 5e-3])
+    for exact in (np.array([0.0, 0.0, 5e-3]), velocity):
+        step = AutomaticPropulsion(axis, settings=cfg).step(0.0, p, None, axis, exact)
+        np.testing.assert_allclose(step.heading, axis, atol=1e-12)
+    for k in range(int(2 * RATE_HZ)):
+        step = ap.step(k / RATE_HZ, p, None, axis, velocity)
+        np.testing.assert_allclose(step.heading, axis, atol=1e-12)
+    # The actuator has moved from straight above toward +x, not across.
+    lean = step.command.center_m - p
+    assert lean[0] > 0.01 and abs(lean[1]) < 1e-12

@@ -247,3 +247,96 @@ def test_a_late_update_does_not_catch_a_jog_up_past_the_deadman() -> None:
     np.testing.assert_allclose(
         _lead_offset(moved) - _lead_offset(start), 0.08 * speed * HEADING, atol=1e-12
     )
+
+
+def test_a_stricter_dead_man_window_refuses_a_longer_jog() -> None:
+    # A deployment's shorter window must apply to every command it accepts, not just the
+    # module's 0.5 s: a jog of 0.5 s would keep moving 0.3 s past a 0.2 s dead-man.
+    mapper = JogMapper(TeleopSettings(max_duration_s=0.2))
+    with pytest.raises(ValueError, match="duration_s"):
+        mapper.submit(JogCommand("forward", 0.002, 0.5, 0.0))
+    assert mapper.active_command is None  # refused, not queued
+    assert mapper.submit(JogCommand("forward", 0.002, 0.2, 0.0))  # the limit itself passes
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("max_speed_m_s", MAX_JOG_SPEED_M_S * 1.01), ("max_duration_s", MAX_JOG_DURATION_S + 0.01)],
+)
+def test_settings_may_not_loosen_the_module_limits(field: str, value: float) -> None:
+    # A deployment may be stricter than the module's limits, never looser.
+    with pytest.raises(ValueError, match=field):
+        TeleopSettings(**{field: value})  # type: ignore[arg-type]
+
+
+def test_up_stops_at_the_upper_distance_limit() -> None:
+    # Held up far longer than the range allows (15 s at 5 mm/s would be 7.5 cm, 2.5 cm past
+    # 20 cm): the distance stops at the limit, where the field can still hold the capsule.
+    settings = TeleopSettings()
+    mapper = JogMapper(settings)
+    t, actuator = 0.0, ABOVE.copy()
+    held: TeleopTarget | None = None
+    for _ in range(30):
+        mapper.submit(JogCommand("up", 0.005, 0.5, t))
+        for _ in range(10):
+            t += 0.05
+            held = mapper.update(t, CAPSULE, HEADING, actuator)
+            assert held is not None
+            actuator = held.actuator_center
+            assert held.distance_m <= settings.max_distance_m
+    assert held is not None
+    assert held.distance_m == pytest.approx(settings.max_distance_m)
+    np.testing.assert_allclose(
+        held.actuator_center, CAPSULE + np.array([0.0, 0.0, settings.max_distance_m]), atol=1e-12
+    )
+
+
+@pytest.mark.parametrize(
+    ("where", "distance", "lean_deg"),
+    [
+        ("too far", 0.25, 0.0),  # parked above the 20 cm range
+        ("too close", 0.08, 0.0),  # below 12 cm: the attraction presses the capsule up
+        ("leaning past the limit", D, 60.0),
+        ("beside the capsule", D, 90.0),
+        ("below the capsule", D, 120.0),
+    ],
+)
+def test_a_jog_from_outside_the_limits_targets_inside_them_from_its_first_update(
+    where: str, distance: float, lean_deg: float
+) -> None:
+    # An actuator left outside the tele-operation envelope (by another controller, or by the
+    # station): the jog's very first target, before any motion is integrated, is already
+    # within the distance range and the lean limit; the jog never holds it outside.
+    settings = TeleopSettings()
+    beta = math.radians(lean_deg)
+    actuator = CAPSULE + distance * (
+        math.sin(beta) * HEADING + math.cos(beta) * np.array([0.0, 0.0, 1.0])
+    )
+    mapper = JogMapper(settings)
+    mapper.submit(JogCommand("forward", 0.005, 0.5, 0.0))
+    for t in (0.0, 0.01):  # at the issue time (nothing moved yet), then one step on
+        target = mapper.update(t, CAPSULE, HEADING, actuator)
+        assert target is not None and target.moving
+        r = target.actuator_center - CAPSULE
+        d = float(np.linalg.norm(r))
+        assert settings.min_distance_m - 1e-12 <= d <= settings.max_distance_m + 1e-12, where
+        assert target.distance_m == pytest.approx(d)
+        lean = math.degrees(math.acos(r[2] / d))
+        assert lean <= settings.max_lead_angle_deg + 1e-9, where
+        # It leans the way the actuator was (forward), not some other way.
+        if lean_deg > 0.0:
+            assert r @ HEADING > 0.0
+        actuator = target.actuator_center
+
+
+def test_the_deadman_flag_rises_exactly_at_the_end_of_the_command() -> None:
+    # The UI and the daemon read the flag to know the target holds: it must not lag the end.
+    mapper = JogMapper()
+    cmd = JogCommand("forward", 0.002, 0.3, 1.0)
+    mapper.submit(cmd)
+    before = mapper.update(cmd.end_t_s - 1e-3, CAPSULE, HEADING, ABOVE)
+    assert before is not None and before.moving and not before.deadman_expired
+    assert not mapper.deadman_expired
+    at_end = mapper.update(cmd.end_t_s, CAPSULE, HEADING, before.actuator_center)
+    assert at_end is not None and not at_end.moving
+    assert at_end.deadman_expired and mapper.deadman_expired

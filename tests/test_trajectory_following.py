@@ -14,6 +14,7 @@ from algorithms.mpc import RobustMPC
 from algorithms.path import path_from_points
 from algorithms.trajectory_following import (
     FollowerSettings,
+    FollowerStep,
     TrajectoryFollower,
     mpc_config_for,
 )
@@ -55,6 +56,97 @@ def _run(
         if step.solved:
             forces.append(float(step.force_N[0]))
     return t, forces
+
+
+TF_ACCURACY_M = 0.002
+"""The TF accuracy target (issue 4, BENCHMARKS.md): within 2 mm of the goal. A capsule whose
+estimate is that far from the goal has not arrived: counting it as there would spend the whole
+target before the estimate's own error."""
+
+STEP_S = 1.0 / 64.0
+"""A step period that is exact in binary, so that times built from it are exact and a dwell
+of 1 s is exactly 64 steps."""
+
+
+def _hold(
+    follower: TrajectoryFollower, t0: float, seconds: float, x: float
+) -> list[tuple[float, FollowerStep]]:
+    """Step every ``STEP_S`` with the capsule held still at ``x`` on the path (the goal is at
+    x = 60 mm, so 0.06 − x is the distance to it along the path)."""
+    p = np.array([x, 0.0, 0.085])
+    steps = []
+    for k in range(round(seconds / STEP_S)):
+        t = t0 + k * STEP_S
+        steps.append((t, follower.step(t, p, np.zeros(3), np.array([1.0, 0, 0]), None)))
+    return steps
+
+
+def _settling_follower() -> tuple[TrajectoryFollower, float]:
+    """A follower whose reference has reached the goal while the capsule was held 2 mm short
+    (outside the band), and the time of its next step."""
+    follower = _follower()
+    steps = _hold(follower, 0.0, 2.0, 0.058)  # the reference brakes in within 1.4 s
+    assert follower.s_reference == 1.0
+    assert not any(step.done for _, step in steps)
+    return follower, steps[-1][0] + STEP_S
+
+
+def test_arrival_needs_the_capsule_inside_the_band_for_the_whole_settle_time() -> None:
+    follower, t = _settling_follower()
+    cfg = follower.settings
+    inside = 0.06 - 0.5 * cfg.settle_tolerance_m
+    # Into the band: not done for the settle time, done (settled) once it has passed.
+    dwell = _hold(follower, t, cfg.settle_time_s + STEP_S, inside)
+    for t_k, step in dwell[:-1]:
+        assert not step.done, (t_k - t, step.reason)
+    t_end, last = dwell[-1]
+    assert t_end - t == cfg.settle_time_s
+    assert last.done and last.reason == "settled"
+
+
+def test_leaving_the_band_restarts_the_settle_dwell() -> None:
+    follower, t = _settling_follower()
+    cfg = follower.settings
+    inside = 0.06 - 0.5 * cfg.settle_tolerance_m
+    # 0.75 of the dwell inside, one step out, then back: the dwell counts from the return.
+    first = _hold(follower, t, 0.75 * cfg.settle_time_s, inside)
+    out = _hold(follower, first[-1][0] + STEP_S, STEP_S, 0.058)
+    back = _hold(follower, out[-1][0] + STEP_S, cfg.settle_time_s + STEP_S, inside)
+    assert not any(step.done for _, step in first + out + back[:-1])
+    assert back[-1][0] - back[0][0] == cfg.settle_time_s
+    assert back[-1][1].done and back[-1][1].reason == "settled"
+
+
+@pytest.mark.parametrize(
+    "short_m",
+    [pytest.param(None, id="just outside the band"), pytest.param(TF_ACCURACY_M, id="2 mm")],
+)
+def test_a_capsule_held_outside_the_settle_tolerance_has_not_arrived(short_m: float | None) -> None:
+    follower, t = _settling_follower()
+    cfg = follower.settings
+    # Just outside the configured band (the boundary works), and at the accuracy target
+    # (the band itself is narrow enough: it must be narrower than the target).
+    distance = 1.1 * cfg.settle_tolerance_m if short_m is None else short_m
+    held = _hold(follower, t, 3.0 * cfg.settle_time_s, 0.06 - distance)
+    assert held[-1][0] - t < cfg.settle_timeout_s  # all of it before the timeout
+    assert not any(step.done for _, step in held)
+
+
+def test_the_reference_waits_for_a_held_capsule_at_the_lead_limit() -> None:
+    # Held still mid-path for 2 s: the reference's profile would run 16 mm ahead, but it
+    # never leads the capsule's projection by more than max_lead_m (floating point: path
+    # coordinates of O(1) times a 0.12 m path).
+    follower = _follower()
+    limit = follower.settings.max_lead_m
+    length = follower.path.length_m
+    leads = [
+        (step.s_reference - step.s_capsule) * length for _, step in _hold(follower, 0.0, 2.0, -0.05)
+    ]
+    assert max(leads) <= limit + 1e-12
+    assert leads[-1] == pytest.approx(limit, abs=1e-12)  # it did wait there
+    # The capsule moving again (3 mm on): the reference leads it by the same limit.
+    moved = _hold(follower, 2.0, 0.5, -0.047)
+    assert all((step.s_reference - step.s_capsule) * length <= limit + 1e-12 for _, step in moved)
 
 
 def test_the_friction_estimate_grows_while_the_capsule_is_held_and_gives_back_after() -> None:
@@ -135,6 +227,9 @@ def test_plain_dragging_follows_a_trajectory_in_a_dry_tube() -> None:
     )
     result = run_tracking(scenario, "dma", seed=2, time_limit_s=40.0)
     assert result.reached, result
+    # Not tightened to the settle band plus the wall play: this run ends by the settle
+    # timeout, not settled (the dry contact holds the capsule ~2 mm short in the estimate with
+    # the friction estimate at its bound), so the settle band bounds nothing here.
     assert result.final_error_m < 0.005
 
 
