@@ -135,30 +135,6 @@ def field_of_sources(
     return dipole_field(r, np.asarray(source_moments, dtype=float)[None, :, :]).sum(axis=1)
 
 
-def gradient_of_sources(
-    points: FloatArray, source_positions: FloatArray, source_moments: FloatArray
-) -> FloatArray:
-    """Total field gradient of several dipoles at many points.
-
-    Parameters
-    ----------
-    points : ndarray, shape (n, 3)
-        Observation points, m.
-    source_positions : ndarray, shape (k, 3)
-        Dipole positions, m.
-    source_moments : ndarray, shape (k, 3)
-        Dipole moments, A·m².
-
-    Returns
-    -------
-    ndarray, shape (n, 3, 3)
-        Summed gradient ``∂B_i/∂x_j`` at each point, T/m.
-    """
-    r = np.asarray(points, dtype=float)[:, None, :] - np.asarray(source_positions, dtype=float)
-    moments = np.asarray(source_moments, dtype=float)[None, :, :]
-    return dipole_field_gradient(r, moments).sum(axis=1)
-
-
 def force_on_dipole(gradient: FloatArray, moment: FloatArray) -> FloatArray:
     """Force on a point dipole in an external field, F = ∇(m·B) = G m.
 

@@ -48,3 +48,16 @@ def test_lead_placement_leans_forward_by_the_lead_angle() -> None:
     np.testing.assert_allclose(p, [0.15 * 0.5, 0.0, 0.15 * np.sqrt(3) / 2], atol=1e-12)
     with pytest.raises(ValueError, match="parallel"):
         actuation.lead_placement(np.zeros(3), np.array([0.0, 0.0, 1.0]), 0.15, 0.3)
+
+
+def test_nearest_turn_shifts_by_whole_turns_to_within_half_a_turn_of_the_reference() -> None:
+    # A multi-turn motor told 0.1 rad while at 40 rad would unwind six turns; the same magnet
+    # orientation is a whole number of turns away, and one of those is within half a turn.
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        angle, reference = rng.uniform(-60.0, 60.0, size=2)
+        shifted = actuation.nearest_turn(angle, reference)
+        turns = (shifted - angle) / (2.0 * np.pi)
+        assert turns == pytest.approx(round(turns), abs=1e-9)
+        assert abs(shifted - reference) <= np.pi + 1e-9
+    assert actuation.nearest_turn(0.1, 40.0) == pytest.approx(0.1 + 6 * 2.0 * np.pi, abs=1e-12)
