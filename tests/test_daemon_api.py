@@ -183,6 +183,9 @@ async def test_estop_stops_the_motor_and_the_arm_at_once(tmp_path: Path) -> None
             "a first actuator command",
         )
         assert station.workflow.latch is None, station.workflow.latch
+        # The arm is tracking (the robot loop has streamed a setpoint): without this, an
+        # e-stop before the first servoL found no target to drop, stopL or not.
+        await until(lambda: sim.world.arm.target_position_base is not None, 5.0, "arm tracking")
         r = await client.post("/api/estop", headers=OBSERVER)
         assert r.status_code == 200 and r.json()["state"] == "estop"
         # The motor got its stop (RMD 0x81: decelerate and hold), the arm its stopL

@@ -17,7 +17,10 @@ from simulators.parameters import ArmParams, PhysicsParams, SensorParams
 
 
 def test_a_reversed_shaft_is_recognised_in_the_world_frame_of_a_yawed_base() -> None:
-    kinematics = nominal_kinematics(GeometryConfig())  # the base is yawed (−90° by default)
+    # Yawed 150°: a shaft judged in the base frame instead of the world's is taken the wrong
+    # way round (at the default −90° the two frames' answers differed only by the sign of a
+    # rounding error, so either passed).
+    kinematics = nominal_kinematics(GeometryConfig(base_yaw_deg=150.0))
     mapping = ActuatorMapping(kinematics, math.radians(720.0))
     capsule = np.array([0.0, 0.0, 0.09])
     center = capsule + np.array([0.0, 0.0, 0.15])

@@ -344,11 +344,13 @@ async def test_a_stop_during_a_registration_applies_nothing(tmp_path: Path) -> N
         # residual field).
         assert station.estimate is None
 
-        # The worker dies with the stop: no new tracker can be built afterwards.
-        def no_worker(model: Any) -> None:
+        # Something fails after the procedure's stop (here the fresh track): the workflow is
+        # freed all the same. (_rebuild_tracker itself takes a dead worker in its stride:
+        # failing inside it tested nothing.)
+        def no_tracker() -> None:
             raise WorkerError("worker gone")
 
-        station._build_tracker = no_worker  # type: ignore[method-assign]
+        station._rebuild_tracker = no_tracker  # type: ignore[method-assign]
         stop = await client.post("/api/estop", headers=OPERATOR)
         assert stop.status_code == 200
         await until(lambda: station.registration.state != "running", 10.0, "the procedure's end")
@@ -404,3 +406,35 @@ def test_a_registration_is_refused_when_the_capsule_was_left_in_or_the_poses_are
     )
     reason = rejection_reason(_register(sparse, readings[few], usable[few]), model, start)
     assert reason is not None and ("condition" in reason or "known to" in reason), reason
+
+
+@pytest.mark.asyncio
+async def test_a_registration_that_fails_after_its_stop_is_a_fault_said(tmp_path: Path) -> None:
+    # An error past the procedure's own handling (here the fresh track after an abort)
+    # ended the task unheard: a "Task exception was never retrieved" in the log, no latch.
+    async with running(_askew_station(tmp_path)) as (client, station):
+        assert (await client.post("/api/lease", headers=OPERATOR)).status_code == 200
+        assert (await act(client, "calibrate")).status_code == 200
+        reply = await act(
+            client,
+            "register",
+            {"patient_and_capsule_away": True, "heights_m": HEIGHTS_M, "frames_per_pose": 5},
+        )
+        assert reply.status_code == 200, reply.text
+        await until(lambda: station.registration.pose >= 2, 60.0, "the second pose")
+
+        def broken_tracker() -> None:
+            raise RuntimeError("no tracker for this model")
+
+        station._rebuild_tracker = broken_tracker  # type: ignore[method-assign]
+        assert (await act(client, "abort")).status_code == 200
+        await until(lambda: station.safe_stops_completed > 0, 10.0, "the safe stop")
+        latch = station.workflow.latch
+        assert latch is not None and latch.kind == "fault", latch
+        assert latch.reason == (
+            "registration ended with an error: RuntimeError: no tracker for this model"
+        )
+        assert station.registration.state == "aborted"
+        assert station.workflow.busy is None and station.stopped and station.arm_goal is None
+        sim = station.devices.sim
+        assert sim is not None and sim.world.arm.target_position_base is None

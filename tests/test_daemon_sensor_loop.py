@@ -84,7 +84,11 @@ async def test_a_localizer_that_keeps_failing_is_a_fault_with_its_own_reason(
         assert "localization failed on 20 frames in a row" in latch.reason
         assert "RuntimeError: singular normal equations" in latch.reason
         assert station.stopped and station.arm_goal is None
-        assert not station._tasks[-1].done()  # the task lives on for after the fault
+        # The task lives on for after the fault: looked at once its safe stop has returned
+        # (the latch comes at the stop's start, with the task still inside it).
+        await until(lambda: station.safe_stops_completed > 0, 5.0, "the safe stop")
+        await asyncio.sleep(0.05)  # a few localization ticks after it
+        assert not station._tasks[-1].done()
 
 
 @pytest.mark.asyncio

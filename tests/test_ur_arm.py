@@ -479,13 +479,15 @@ async def test_servo_streaming_through_the_real_control_interface(
 async def test_the_watchdog_stops_the_program_when_the_stream_stops(
     fake: FakeURController, arms: Callable[..., URArm]
 ) -> None:
-    arm = arms(watchdog_hz=20.0)
+    # 10 Hz: a 100 ms watchdog, so that only a stall of the test itself longer than that (not
+    # a busy machine's scheduling) could trip it while the stream still runs.
+    arm = arms(watchdog_hz=10.0)
     await arm.connect()
     await arm.enable()
     start = await arm.read_state()
     await _stream(arm, start.tcp_position_base_m, start.tcp_rotation_base, 0.05)
     assert fake.program_running
-    await asyncio.sleep(0.2)  # four watchdog periods of silence
+    await asyncio.sleep(0.4)  # four watchdog periods of silence
     assert not fake.program_running
     assert any("watchdog expired" in e for e in fake.events)
     with pytest.raises(DeviceFaultError, match="not running"):

@@ -259,6 +259,9 @@ class Station:
         self.registration = RegistrationProgress()
         """The last actuator registration of this run (or the stored one in force)."""
         self._registration_task: asyncio.Task[None] | None = None
+        self._registration_stop: asyncio.Task[None] | None = None
+        """The safe stop after a registration that ended with an error (kept: a task nobody
+        holds may be collected before it has run)."""
         self.compute = ComputeWorker(self.navigator_config, on_death=self._worker_died)
         self._model: ArrayModel | None = None
         self._last_snapshot: dict[str, Any] | None = None
@@ -1253,6 +1256,7 @@ class Station:
         self._registration_task = asyncio.get_running_loop().create_task(
             self._register(run), name="capnav-registration"
         )
+        self._registration_task.add_done_callback(self._registration_ended)
         self.event(
             "registration",
             f"started: {len(poses)} poses, {frames_per_pose} frames each",
@@ -1320,6 +1324,18 @@ class Station:
             # Only now may another action start (its motion must not meet this one's stop).
             progress.state, progress.message, progress.phase = state, message, ""
             self.workflow.busy = None
+
+    def _registration_ended(self, task: asyncio.Task[None]) -> None:
+        """A procedure that failed after its own handling (its stop, the fresh track, its
+        event) would end unheard, as a task exception nobody retrieves: a fault, said."""
+        if task.cancelled() or task.exception() is None or self.shutting_down:
+            return
+        error = task.exception()
+        log.error("registration ended with an error", exc_info=error)
+        reason = f"registration ended with an error: {type(error).__name__}: {error}"
+        self._registration_stop = asyncio.get_running_loop().create_task(
+            self.safe_stop("fault", reason), name="capnav-registration-stop"
+        )
 
     def _rebuild_tracker(self) -> None:
         if self._model is None or not self.compute.alive:
