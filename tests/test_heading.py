@@ -120,6 +120,15 @@ def test_sweep_measure_of_known_arcs() -> None:
     assert sweep_from_eigenvalues(np.linalg.eigvalsh(still.T @ still)) == pytest.approx(0.0)
     # Moments scattered in all directions fit no plane: no sweep either.
     assert sweep_from_eigenvalues(np.array([1.0, 1.0, 1.0])) == pytest.approx(0.0)
+    # Nor does such scatter around a still moment: moments spread uniformly over the sphere
+    # add c·I to S (the mean of m mᵀ over the sphere is I/3), which moves λ3 and λ2 alike.
+    assert sweep_from_eigenvalues(np.array([0.2, 0.2, 1.0])) == pytest.approx(0.0)
+    # Added to a swept arc, it leaves the arc as it was: the measure is (λ2 − λ3)/(λ1 − λ3).
+    roll = np.linspace(-0.5, 0.5, 2001) * np.radians(90.0)
+    m = _moments(np.array([0.0, 0.0, 1.0]), roll)
+    lam = np.linalg.eigvalsh(m.T @ m / roll.size)
+    for c in (0.05, 0.2, 1.0):
+        assert sweep_from_eigenvalues(lam + c) == pytest.approx(90.0, abs=0.5)
     with pytest.raises(ValueError, match="eigenvalues"):
         sweep_from_eigenvalues(np.zeros(3))
 
@@ -314,6 +323,37 @@ def test_velocity_noise_alone_does_not_move_a_held_heading() -> None:
     assert moving_noise > 0  # the test did exercise noise above the threshold
 
 
+def test_a_held_heading_does_not_random_walk_with_the_moment_noise() -> None:
+    """Held for 30 s with noisy moments (1.5° per axis, no rolling), the heading is the last
+    good one made ⟂ to each new moment, never the last output re-projected again and again:
+    so it is never further from the last good heading than the new moment is from the moment
+    that heading was made ⟂ to (projecting a unit vector ⟂ m_ref onto the plane ⟂ m turns
+    it by asin(|h·m|) ≤ the angle between m and m_ref)."""
+    rng = np.random.default_rng(18)
+    axis = np.array([1.0, 0.0, 0.0])
+    m0 = np.array([0.0, 0.6, 0.8])
+    t = np.arange(3200) / RATE_HZ
+    est = HeadingEstimator()
+    reference: np.ndarray | None = None
+    m_reference = m0
+    held = 0
+    for k in range(t.size):
+        m = _noisy(m0[None, :], SIGMA_M_RAD, rng)[0]
+        moving = t[k] < 2.0  # 2 s forward at 10 mm/s set the heading, then it rests
+        r = est.update(float(t[k]), m, 10e-3 * axis if moving else np.zeros(3))
+        if r.heading is None:  # the first frames, before the motion is sustained
+            assert reference is None
+            continue
+        h = _checked(r, m)
+        if r.source != "held":
+            reference, m_reference = h, m
+            continue
+        assert reference is not None
+        held += 1
+        assert _angle_deg(h, reference) <= _angle_deg(m, m_reference) + 1e-9
+    assert held > 2900
+
+
 def test_small_rocking_is_ill_conditioned_and_falls_back() -> None:
     rng = np.random.default_rng(16)
     axis = np.array([0.0, 0.6, 0.8])
@@ -348,11 +388,22 @@ def test_small_rocking_is_ill_conditioned_and_falls_back() -> None:
 
 
 def test_motion_along_the_moment_says_nothing_about_the_axis() -> None:
-    est = HeadingEstimator()
+    """Motion within ~12° of the moment (its part ⟂ to it below 0.2) does not say where the
+    axis is; 20° off it does: the heading is the motion made ⟂ to the moment."""
     m0 = np.array([0.0, 1.0, 0.0])
+    across = np.array([0.0, 0.0, 1.0])
+    for off_deg in (0.0, 5.0):
+        est = HeadingEstimator()
+        v = 5e-3 * (np.cos(np.radians(off_deg)) * m0 + np.sin(np.radians(off_deg)) * across)
+        for k in range(200):
+            r = est.update(k / RATE_HZ, m0, v)
+        assert r.source == "none" and r.heading is None, off_deg
+    est = HeadingEstimator()
+    v = 5e-3 * (np.cos(np.radians(20.0)) * m0 + np.sin(np.radians(20.0)) * across)
     for k in range(200):
-        r = est.update(k / RATE_HZ, m0, 5e-3 * m0)
-    assert r.source == "none" and r.heading is None
+        r = est.update(k / RATE_HZ, m0, v)
+    assert r.source == "motion"
+    np.testing.assert_allclose(_checked(r, m0), across, atol=1e-12)
 
 
 def test_reset_forgets_samples_heading_and_sign() -> None:
@@ -412,6 +463,24 @@ def test_a_direction_hint_fixes_the_sign_before_any_motion() -> None:
     assert known and heading is not None and heading @ axis > 0.99
     with pytest.raises(ValueError, match="zero"):
         HeadingEstimator().set_direction_hint(np.zeros(3))
+
+
+@pytest.mark.parametrize(("off_deg", "used"), [(50.0, True), (70.0, False), (90.0, False)])
+def test_a_direction_hint_far_from_the_axis_is_ignored(off_deg: float, used: bool) -> None:
+    """A hint sets the sign only within 60° of the fitted axis: further off it says little
+    about which way the axis points, and across it nothing."""
+    axis = np.array([0.0, 1.0, 0.0])
+    off = np.radians(off_deg)
+    estimator = HeadingEstimator()
+    estimator.set_direction_hint(np.array([np.sin(off), np.cos(off), 0.0]))
+    for k in range(100):  # rocking in place about y, no motion
+        angle = 0.5 * np.pi * np.sin(2 * np.pi * k / 100)
+        moment = np.array([np.cos(angle), 0.0, np.sin(angle)])
+        result = estimator.update(k * 0.01, moment, np.zeros(3))
+    assert result.source == "nvf"
+    assert estimator.sign_known is used
+    if used:
+        assert _checked(result, moment) @ axis > 0.99
 
 
 def test_velocity_noise_across_the_lumen_does_not_turn_a_known_heading() -> None:

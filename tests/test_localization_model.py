@@ -316,6 +316,35 @@ def test_the_weights_fall_back_to_the_noise_and_grow_with_the_field() -> None:
     assert sigma[0] > 10 * NOISE_T > sigma[1] > NOISE_T  # 0.7 % of 1000 µT = 7 µT
 
 
+def test_the_weights_are_the_documented_error_model_at_the_station_distances() -> None:
+    """σ_i² = σ_n² + c_s²|B_c + B_a|² + σ_s²·9(|B_c|²/r_c² + |B_a|²/r_a²) (the model module's
+    docstring), with the fields from magpylib and the distances from the geometry. Both
+    magnets sit about 15 cm from the sensors, where 9σ_s²/r² (0.3 mm) is comparable to c_s²
+    (0.7 %): the position term is not negligible there, so a wrong factor on it shows."""
+    model = station(sensor_scale_sigma_rel=0.007, sensor_position_sigma_m=0.3e-3)
+    sensors = model.sensor_positions_m[[34, 35, 44, 45]]  # (±0.03, ±0.03, 0)
+    capsule_at = np.array([-0.03, 0.0, 0.14])
+    actuator_at = np.array([0.03, 0.0, 0.14])  # beside it: as far from the sensors
+    capsule = magpy.misc.Dipole(
+        moment=RING_MOMENT_AM2 * _unit(np.array([0.3, -0.5, 0.8])), position=capsule_at
+    ).getB(sensors)
+    actuator = sphere_field(sensors, actuator_at, np.array([20.0, -40.0, 50.0]))
+    r_c = np.linalg.norm(sensors - capsule_at, axis=1)
+    r_a = np.linalg.norm(sensors - actuator_at, axis=1)
+    assert np.all((np.abs(r_c - 0.15) < 0.01) & (np.abs(r_a - 0.15) < 0.01))
+    b2 = np.sum((capsule + actuator) ** 2, axis=1)
+    scale_term = 0.007**2 * b2
+    position_term = (
+        (0.3e-3) ** 2
+        * 9.0
+        * (np.sum(capsule**2, axis=1) / r_c**2 + np.sum(actuator**2, axis=1) / r_a**2)
+    )
+    assert np.all(position_term > 0.3 * scale_term)  # the premise: comparable terms
+    expected = np.sqrt(NOISE_T**2 + scale_term + position_term)
+    sigma = mm.sensor_sigmas(model, capsule.T, actuator.T, 1.0 / r_c, 1.0 / r_a)
+    np.testing.assert_allclose(sigma, expected, rtol=1e-12)  # the same sums, rounding apart
+
+
 def test_bad_station_and_problem_inputs_are_refused_with_their_name() -> None:
     positions = grid_positions()
     with pytest.raises(ValueError, match="background_T"):

@@ -320,10 +320,13 @@ def test_an_actuator_off_its_reported_pose_is_named_as_the_reason(scene: Scene) 
 
 def test_data_with_no_capsule_is_lost_with_no_made_up_pose(scene: Scene) -> None:
     """Only the background, the actuator and noise: every frame is LOST with a NaN pose and
-    quality 0. When the capsule appears, it is INITIALISED."""
+    quality 0, and the frames that searched say that there is no capsule (the fit then
+    wanders anywhere, out of the workspace too, but that is not the reason). When the
+    capsule appears, it is INITIALISED."""
     rng = np.random.default_rng(8)
     tracker = Tracker(scene.model)
     no_capsule = scene.clean - scene._ring(scene.capsule, scene.moment_dir)
+    searched = 0
     for k in range(10):
         B = no_capsule[k] + rng.normal(0.0, NOISE_T, (80, 3))
         e = tracker.update(
@@ -336,6 +339,10 @@ def test_data_with_no_capsule_is_lost_with_no_made_up_pose(scene: Scene) -> None
         assert e.status is Status.LOST
         assert e.quality == 0.0
         assert np.all(np.isnan(e.position_m)) and e.heading is None
+        # The global search runs every reinit_interval_s; the frames between only wait.
+        assert e.failure in ("search: no capsule in the data", "lost; next global search due later")
+        searched += e.failure == "search: no capsule in the data"
+    assert searched >= 2  # frame 0 and at least one retry 50 ms later
     k = 10
     e = tracker.update(
         scene.t[k],
@@ -346,6 +353,130 @@ def test_data_with_no_capsule_is_lost_with_no_made_up_pose(scene: Scene) -> None
     )
     assert e.status is Status.INITIALISED
     assert np.linalg.norm(e.position_m - scene.capsule[k]) < scene.tolerance_m(k)
+
+
+def test_a_fit_outside_the_workspace_is_refused_naming_it(scene: Scene) -> None:
+    """The capsule 9 cm up, a workspace that ends at 8 cm: the search finds the capsule where
+    it is, and the tracker refuses the pose as unphysical (LOST, no made-up pose)."""
+    config = TrackerConfig(workspace_max_m=(0.40, 0.34, 0.08))
+    estimates = _run(Tracker(scene.model, config), scene, scene.noisy(14))
+    assert all(e.status is Status.LOST and np.isnan(e.position_m).all() for e in estimates)
+    assert estimates[0].failure == "search: outside the workspace"
+
+
+def test_a_fit_inside_the_actuator_is_refused_naming_it(scene: Scene) -> None:
+    """The actuator 15 cm above the capsule, a keep-out radius of 16 cm around its centre:
+    the pose that explains the data is within it, so it is refused (LOST)."""
+    config = TrackerConfig(keep_out_radius_m=0.16)
+    estimates = _run(Tracker(scene.model, config), scene, scene.noisy(15))
+    assert all(e.status is Status.LOST and np.isnan(e.position_m).all() for e in estimates)
+    assert estimates[0].failure == "search: inside the actuator"
+
+
+def test_a_jump_faster_than_the_capsule_can_move_is_refused_even_if_it_fits(
+    scene: Scene,
+) -> None:
+    """From frame 20 the capsule is 12 mm further along. The warm fit follows it and explains
+    the data, but 12 mm in 10 ms is 1.2 m/s, six times the fastest the capsule moves: the fit
+    is refused as a jump (allowed: 0.2 m/s × 10 ms + the 5 mm margin + 3σ ≈ 8 mm) and the
+    search starts a new track there. The same move over 70 ms without data (allowed ≈ 20 mm)
+    is within reach and is tracked."""
+    moved = scene.capsule + np.array([0.012, 0.0, 0.0])
+    B = scene.noisy(16)
+    B[20:] += scene._ring(moved[20:], scene.moment_dir[20:])
+    B[20:] -= scene._ring(scene.capsule[20:], scene.moment_dir[20:])
+    estimates = _run(Tracker(scene.model), scene, B)
+    assert all(e.status is Status.TRACKING for e in estimates[1:20])
+    assert estimates[20].status is Status.REINITIALISED
+    assert estimates[20].failure is not None and estimates[20].failure.startswith("jump of ")
+    assert all(e.status is Status.TRACKING for e in estimates[21:])
+    assert np.linalg.norm(estimates[20].position_m - moved[20]) < scene.tolerance_m(20, moved[20])
+
+    tracker = Tracker(scene.model)
+    frames = [*range(20), *range(26, 40)]  # frames 20–25 never arrive
+    for k in frames:
+        e = tracker.update(
+            scene.t[k],
+            B[k],
+            np.ones(80, dtype=bool),
+            scene.reported_center[k],
+            scene.reported_moment[k],
+        )
+        assert e.status is (Status.INITIALISED if k == 0 else Status.TRACKING), (k, e.failure)
+
+
+def test_a_carried_actuator_correction_is_forgotten_over_the_drift_time(scene: Scene) -> None:
+    """Frames 0–29 with the arm's error :data:`ERROR`; then a pause of the drift time
+    (10 s) in which the arm is re-registered: frames 30–59 carry another error, of the same
+    size. The carried correction (by then known to ~0.02 mm) has regrown to the station's
+    prior, so the fit learns the new one instead of loading the difference onto the capsule:
+    the capsule stays within tolerance and the corrected actuator ends nearer the new truth
+    than the old correction is."""
+    new_error = ActuatorError(
+        offset_m=(-0.2e-3, 0.15e-3, -0.1e-3), rotvec=(-1.0e-3, 0.8e-3, -0.6e-3), scale=-0.005
+    )
+    old_center, old_moment = ERROR.apply(scene.reported_center, scene.reported_moment)
+    new_center, new_moment = new_error.apply(scene.reported_center, scene.reported_moment)
+    B = scene.noisy(17)
+    B[30:] += scene._sphere(new_center[30:], new_moment[30:])
+    B[30:] -= scene._sphere(old_center[30:], old_moment[30:])
+    tracker = Tracker(scene.model)
+    pause = tracker.config.actuator_drift_time_s
+    estimates = [
+        tracker.update(
+            scene.t[k] + (pause if k >= 30 else 0.0),
+            B[k],
+            np.ones(80, dtype=bool),
+            scene.reported_center[k],
+            scene.reported_moment[k],
+        )
+        for k in range(60)
+    ]
+    assert all(e.status is Status.TRACKING for e in estimates[1:])
+    tol = scene.tolerance_m()
+    assert all(
+        np.linalg.norm(e.position_m - p) < tol
+        for e, p in zip(estimates[30:], scene.capsule[30:], strict=True)
+    )
+    change = np.linalg.norm(new_center[-1] - old_center[-1])
+    assert np.linalg.norm(estimates[-1].actuator_position_m - new_center[-1]) < 0.5 * change
+
+
+def test_after_a_gap_the_subarray_is_where_the_capsule_has_moved_to() -> None:
+    """A capsule moving at 5 cm/s, tracked for 0.2 s; then no data for 1.5 s, in which it
+    moves 75 mm (more than a pitch) and some sensors under where it was go faulty (+300 µT,
+    still flagged usable). The sub-array is picked around last position + velocity × Δt,
+    so those sensors, outside the window there, are not used: the track goes on."""
+    scene = Scene(180, start=(-0.10, 0.01, 0.09), speed_m_s=0.05)
+    resume = 169
+    xy = scene.model.sensor_positions_m[:, :2]
+
+    def past_the_window_edge(p: np.ndarray) -> np.ndarray:
+        """Horizontal distance of each sensor beyond the edge of the 25-sensor window at p."""
+        d = np.hypot(*(xy - p[:2]).T)
+        edge = np.sort(d)[24:26].mean()
+        return d - edge
+
+    # In the window before the gap and out of it after, both by 10 mm: far more than the
+    # prediction's error (the velocity's few mm/s over 1.5 s).
+    faulty = np.flatnonzero(
+        (past_the_window_edge(scene.capsule[19]) < -0.01)
+        & (past_the_window_edge(scene.capsule[resume]) > 0.01)
+    )
+    assert faulty.size >= 3
+    B = scene.noisy(18)
+    B[resume:, faulty] += 300e-6
+    tracker = Tracker(scene.model)
+    for k in [*range(20), *range(resume, 180)]:
+        e = tracker.update(
+            scene.t[k],
+            B[k],
+            np.ones(80, dtype=bool),
+            scene.reported_center[k],
+            scene.reported_moment[k],
+        )
+        assert e.status in (Status.INITIALISED, Status.TRACKING), (k, e.failure)
+        assert np.linalg.norm(e.position_m - scene.capsule[k]) < scene.tolerance_m(k)
 
 
 def test_too_few_usable_sensors_is_no_data(scene: Scene) -> None:

@@ -758,6 +758,12 @@ class Tracker:
             return "non-finite fit"
         if r.chi > cfg.chi_fail:
             return f"residual χ = {r.chi:.2f} > {cfg.chi_fail}"
+        # Before the unphysical checks: a "capsule" fitted to data that hold none wanders off
+        # anywhere (typically out of the workspace), and the reason to give is that there is
+        # no capsule, not where the fit wandered to.
+        with_capsule, without = mm.detection_chi2(fit.problem, state)
+        if without - with_capsule < cfg.detection_chi2:
+            return "no capsule in the data"
         lo, hi = self._workspace
         if np.any(p < lo) or np.any(p > hi):
             return "outside the workspace"
@@ -768,9 +774,6 @@ class Tracker:
             return "actuator correction beyond its prior"
         if cfg.refine_capsule_moment and not 0.5 <= state.capsule_scale <= 2.0:
             return f"capsule moment scale {state.capsule_scale:.2f}"
-        with_capsule, without = mm.detection_chi2(fit.problem, state)
-        if without - with_capsule < cfg.detection_chi2:
-            return "no capsule in the data"
         if jump and self._state is not None:
             allowed = self._jump_allowance(t, r.position_sigma_m)
             moved = float(np.linalg.norm(p - self._state.position_m))
