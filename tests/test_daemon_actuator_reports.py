@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from algorithms.localization.report_history import ActuatorReportHistory
 from server.config import GeometryConfig
@@ -143,6 +144,44 @@ def test_the_arm_position_is_interpolated_at_the_motor_instant(t_s: float) -> No
     (report,) = reporter.arm(0.024, _flange(0.024), ROTATION)
     exact = mapping.pose(_flange(t_s), ROTATION, 0.0)
     np.testing.assert_allclose(report.center_m, exact.center_m, atol=1e-12)
+
+
+TURN_RATE_RAD_S = 0.5  # the flange's fastest turn (the reporter's stated bound)
+TURN_AXIS = np.array([1.0, -2.0, 0.5]) / math.sqrt(5.25)  # oblique: tilts and turns the shaft
+
+
+def _flange_rotation(t_s: float) -> np.ndarray:
+    """The flange turning steadily about an oblique base axis (scipy's rotation vector)."""
+    return Rotation.from_rotvec(TURN_AXIS * TURN_RATE_RAD_S * t_s).as_matrix()
+
+
+def test_the_arm_rotation_at_the_motor_instant_is_the_nearer_arm_states() -> None:
+    mapping = _mapping()
+    reporter = ActuatorReporter(mapping, ActuatorReportHistory(capacity=512), MAX_ARM_GAP_S)
+    made = []
+    for t, kind in EVENTS:
+        if kind == "arm":
+            made += reporter.arm(t, _flange(t), _flange_rotation(t))
+        else:
+            made += reporter.motor(t, _rocking_angle(t))
+    assert len(made) > 90
+    # The nearer arm state's rotation is at most half an arm period from the motor instant:
+    # the flange has turned at most that much, and the magnet's centre (off the flange) and
+    # its moment with it. The moment's angle and the centre's offset are rigid in the flange.
+    half_period = 0.5 * float(np.max(np.diff(ARM_T)))
+    bound_rad = TURN_RATE_RAD_S * half_period
+    for report in made:
+        exact = mapping.pose(
+            _flange(report.t_s), _flange_rotation(report.t_s), _rocking_angle(report.t_s)
+        )
+        cosine = float(report.moment_Am2 @ exact.moment_Am2) / (
+            float(np.linalg.norm(report.moment_Am2)) * float(np.linalg.norm(exact.moment_Am2))
+        )
+        # + floating point (acos near 1: ~1e-13 rad at these angles)
+        assert math.acos(min(1.0, cosine)) <= bound_rad + 1e-9, report.t_s
+        lever = float(np.linalg.norm(exact.center_m - _flange(report.t_s)))
+        center_error = float(np.linalg.norm(report.center_m - exact.center_m))
+        assert center_error <= lever * bound_rad + 1e-12, report.t_s
 
 
 def test_no_pose_is_made_up_across_a_gap_in_the_arm_states() -> None:

@@ -27,6 +27,7 @@ from server.daemon.kinematics import RegisteredKinematics
 from server.daemon.registration import Registration, rejection_reason
 from server.daemon.station import Station
 from simulators.actuator import ActuatorKinematics
+from simulators.world import World
 from tests.daemon.harness import OPERATOR, act, config, running, until
 
 HEIGHTS_M = [0.20, 0.27]
@@ -361,6 +362,35 @@ async def test_a_stop_during_a_registration_applies_nothing(tmp_path: Path) -> N
         assert sim is not None and not sim.world.capsule_removed
         assert station.workflow.busy is None and station.arm_goal is None
         assert "in progress" not in (station.workflow.why_not("calibrate") or "")
+
+
+@pytest.mark.asyncio
+async def test_a_fit_with_the_capsule_left_in_is_rejected_and_the_geometry_in_force_kept(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The operator confirmed the capsule away, but it stayed in the tube: the world ignores
+    # the station taking it out, so the array sees the capsule in every frame.
+    capsule_stays = property(lambda w: False, lambda w, v: None)
+    monkeypatch.setattr(World, "capsule_removed", capsule_stays, raising=False)
+    async with running(_askew_station(tmp_path)) as (client, station):
+        nominal = station.mapping.kinematics
+        before = _geometry_error(station)
+        await _register_in_background(client, HEIGHTS_M)
+        await until(lambda: station.registration.state != "running", 120.0, "the registration")
+        progress = station.registration
+        assert progress.state == "rejected", progress.message
+        assert (
+            progress.message.startswith("not applied: ") and "capsule left in" in progress.message
+        )
+        figures = progress.figures
+        assert figures is not None
+        assert figures["residual_uT"] * 1e-6 > registration_module.MAX_RESIDUAL_T
+        # Nothing of the fit is in force or stored: the tape-measured geometry still is.
+        assert station.mapping.kinematics is nominal
+        assert _geometry_error(station) == before
+        assert station.storage is not None
+        assert station.storage.latest_calibration("registration") is None
+        assert station.workflow.busy is None and station.stopped
 
 
 def test_a_registration_is_refused_when_the_capsule_was_left_in_or_the_poses_are_too_few() -> None:

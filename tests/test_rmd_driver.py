@@ -447,17 +447,35 @@ async def test_a_can_error_on_send_is_a_connection_error(
 
 @GENERATIONS
 @pytest.mark.asyncio
-async def test_host_silence_stops_the_motor(rig_factory: RigFactory, generation: str) -> None:
-    silence = 0.2
+async def test_host_silence_stops_the_motor(
+    rig_factory: RigFactory, monkeypatch: pytest.MonkeyPatch, generation: str
+) -> None:
+    silence = 0.5
+    # The last exchange is slow: its reply reaches the host this long after the call (a
+    # loaded host, a busy bus). More than SLACK_S, so a window counted from the reply instead
+    # of the call ends after the bound below whatever the scheduling; less than the window,
+    # so the stop still falls due while nothing is in flight.
+    delay = SLACK_S + 0.05
     rig = await enabled(rig_factory, generation, host_silence_s=silence)
     for _ in range(8):  # a host streaming set-points well inside the window is never stopped
         await rig.motor.command_speed(1.0)
         await rig.wait(0.02)
     assert rig.motor.host_silence_stops == 0 and rig.sim.motor.mode == "speed"
-    # The silence runs from the host's last call, not from when its frame reached the drive
-    # (on a loaded host the frame can arrive tens of ms after the call).
+    slow_reply = True
+    reply_within = RMDMotor._reply_within
+
+    async def delayed(self: RMDMotor, reader: Any, command: int, timeout_s: float) -> bytes:
+        data = await reply_within(self, reader, command, timeout_s)
+        if slow_reply and command == rp.Command.SPEED:
+            await asyncio.sleep(delay)
+        return data
+
+    monkeypatch.setattr(RMDMotor, "_reply_within", delayed)
+    # The silence runs from the host's last call, not from when that exchange ended.
     last_call = rig.clock.now()
     await rig.motor.command_speed(1.0)
+    slow_reply = False
+    assert rig.clock.now() - last_call >= delay
     await rig.wait(silence + SLACK_S + 0.05)
     assert rig.motor.host_silence_stops == 1
     assert rig.sim.motor.mode == "stopped" and rig.motor.state is DeviceState.ENABLED
@@ -551,6 +569,54 @@ async def test_v4_watchdog_cuts_the_output_when_the_host_freezes(
     assert rig.sim.watchdog_settings == [150, 0, 150]
     await rig.motor.command_speed(2.0)
     assert rig.sim.motor.mode == "speed"
+
+
+# A real drive may lose its 0xF1 notice on the bus, or not send one (firmwares differ): each
+# sign of the trip alone makes the driver FAULT.
+
+
+@pytest.mark.asyncio
+async def test_v4_watchdog_trip_is_caught_from_the_echo_alone_when_no_0xf1_comes(
+    rig_factory: RigFactory, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    rig = await enabled(rig_factory, "v4", watchdog_ms=150, host_silence_s=None)
+    send = rig.sim._send
+
+    def no_notice(payload: bytes, *, notice: bool = False) -> None:
+        if not notice:
+            send(payload)
+
+    monkeypatch.setattr(rig.sim, "_send", no_notice)
+    await rig.motor.command_speed(2.0)
+    rig.clock.wait_until(rig.clock.now() + 0.4)  # the whole process stalls
+    with pytest.raises(DeviceFaultError, match="only echoed the command"):
+        await rig.motor.command_speed(2.0)
+    assert rig.sim.watchdog_trips == 1 and rig.sim.motor.mode == "off"
+    assert rig.motor.state is DeviceState.FAULT
+
+
+@pytest.mark.asyncio
+async def test_v4_watchdog_trip_is_caught_from_0xf1_alone_when_the_command_is_answered(
+    rig_factory: RigFactory, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    rig = await enabled(rig_factory, "v4", watchdog_ms=150, host_silence_s=None)
+    send = rig.sim._send
+
+    def answer_instead_of_echo(payload: bytes, *, notice: bool = False) -> None:
+        # The drive answers the first command after the trip with an ordinary status reply
+        # (without executing it) instead of echoing it.
+        if not notice and payload[0] == rp.Command.SPEED and payload == rig.sim.requests[-1][1]:
+            payload = rig.sim._status2(rp.Command.SPEED)
+            assert not rp.is_echo(rig.sim.requests[-1][1], payload)
+        send(payload, notice=notice)
+
+    monkeypatch.setattr(rig.sim, "_send", answer_instead_of_echo)
+    await rig.motor.command_speed(2.0)
+    rig.clock.wait_until(rig.clock.now() + 0.4)  # the whole process stalls
+    with pytest.raises(DeviceFaultError, match=r"0xF1 received"):
+        await rig.motor.command_speed(2.0)
+    assert rig.sim.watchdog_trips == 1 and rig.sim.motor.mode == "off"
+    assert rig.motor.state is DeviceState.FAULT
 
 
 @pytest.mark.asyncio
