@@ -338,12 +338,19 @@ class CapsulePhysics:
             + p.twist_load_N_per_rad * abs(self.twist_rad)
         )
 
-        # Tissue follows a share of the roll until it has wound up to its limit, then slips.
+        # Tissue follows a share of the roll until it has wound up to its limit; there it
+        # stays, following only what offsets its own relaxation, and the rest of the roll
+        # slips. (A transfer of 0 at the limit let the tissue relax for a step and wind back
+        # the next: every other step slipped by the whole roll plus the relaxation.)
         transfer = p.twist_transfer
-        winding_further = self.twist_rad * self.roll_rate_rad_s > 0.0
-        if winding_further and abs(self.twist_rad) >= p.twist_limit_rad:
-            transfer = 0.0
         relax_rate = self.twist_rad / p.twist_relax_s if p.twist_transfer > 0.0 else 0.0
+        held_at_limit = False
+        if transfer > 0.0 and self.twist_rad * self.roll_rate_rad_s > 0.0:
+            # Winding further: the share that brings the twist just to its limit this step.
+            room_rad = max(p.twist_limit_rad - abs(self.twist_rad), 0.0)
+            to_limit = (room_rad / dt_s + abs(relax_rate)) / abs(self.roll_rate_rad_s)
+            held_at_limit = to_limit < transfer
+            transfer = min(transfer, to_limit)
 
         v_new, w_new, friction_axial, sticking = self._contact_step(
             dt_s, axial, torque_axial, roll_stiffness, wall_load, transfer, relax_rate
@@ -362,10 +369,14 @@ class CapsulePhysics:
         self.speed_m_s = v_new
         self.roll_rate_rad_s = w_new
         self.roll_rad += dt_s * w_new
-        if p.twist_transfer > 0.0:
+        if held_at_limit:
+            # At the limit, whatever the roll ended at this step (the share above used the
+            # roll it began with).
+            self.twist_rad = math.copysign(p.twist_limit_rad, self.twist_rad)
+        elif p.twist_transfer > 0.0:
             twist = self.twist_rad + dt_s * (transfer * w_new - relax_rate)
             self.twist_rad = max(-p.twist_limit_rad, min(p.twist_limit_rad, twist))
-            self.max_abs_twist_rad = max(self.max_abs_twist_rad, abs(self.twist_rad))
+        self.max_abs_twist_rad = max(self.max_abs_twist_rad, abs(self.twist_rad))
         s_new = self.s_m + dt_s * v_new
         if s_new <= 0.0 or s_new >= self.tube.length_m:
             # The tube is closed at both ends: the capsule stops against them.

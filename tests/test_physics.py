@@ -472,8 +472,9 @@ def test_held_still_the_twisted_tissue_relaxes_with_its_time_constant() -> None:
 
 def test_the_tissue_follows_a_share_of_the_roll_until_its_limit_then_the_roll_slips() -> None:
     """The contact slips by the roll the tissue does not follow, R·((1 − transfer)·ω + θ/τ);
-    at the twist limit, winding further, the tissue slips round and the whole roll slips. The
-    friction on a pushed, spinning capsule takes the slip's axial share µN·v/|slip|."""
+    at the twist limit, winding further, the tissue stays there (it follows only what offsets
+    its relaxation, θ/τ) and the whole roll slips: R·ω. The friction on a pushed, spinning
+    capsule takes the slip's axial share µN·v/|slip|."""
     push = 2e-3
     for twist_fraction, followed in ((0.0, True), (1.0, False)):
         cap = _colon_in_wide_tube()
@@ -483,15 +484,36 @@ def test_the_tissue_follows_a_share_of_the_roll_until_its_limit_then_the_roll_sl
         cap.speed_m_s = 1e-3
         cap.step(0.002, None, None, extra_force_N=np.array([push, 0.0, 0.0]))
         assert not cap.contact.sticking
-        transfer = p.twist_transfer if followed else 0.0
         radius = p.capsule_radius_mm * 1e-3
         relax = twist_fraction * p.twist_limit_rad / p.twist_relax_s
+        transfer = p.twist_transfer if followed else relax / 20.0  # the roll rate it met
         v, w = cap.speed_m_s, cap.roll_rate_rad_s
         tangential = radius * ((1.0 - transfer) * w + relax)
         mu_n = p.friction_coefficient * cap.contact.wall_load_N
         assert -cap.contact.axial_friction_N == pytest.approx(
             mu_n * v / math.hypot(v, tangential), rel=1e-9
         )
+
+
+def test_a_roll_kept_up_at_the_twist_limit_holds_the_tissue_there_step_after_step() -> None:
+    """Wound to its limit, the tissue stays at it while the roll goes on: the twist and the
+    friction do not alternate from one step to the next (they did, the tissue relaxing one
+    step at a transfer of 0 and winding back the next, the friction cut overstated on every
+    other step)."""
+    cap = _colon_in_wide_tube()
+    p = cap.params
+    cap.twist_rad = p.twist_limit_rad
+    twists, frictions = [], []
+    for _ in range(200):
+        cap.roll_rate_rad_s = 20.0  # a roll the field keeps up
+        cap.speed_m_s = 1e-3
+        cap.step(0.002, None, None, extra_force_N=np.array([2e-3, 0.0, 0.0]))
+        twists.append(cap.twist_rad)
+        frictions.append(cap.contact.axial_friction_N)
+    # Floating point only: the share that holds it is computed from the twist each step.
+    assert np.ptp(twists) <= 1e-12 * p.twist_limit_rad
+    assert twists[-1] == pytest.approx(p.twist_limit_rad, rel=1e-12)
+    assert np.ptp(frictions) <= 1e-9 * abs(float(np.mean(frictions)))
 
 
 def test_peristalsis_pushes_toward_the_start_at_the_configured_rate() -> None:
