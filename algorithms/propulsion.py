@@ -10,6 +10,9 @@ Each step takes the *estimated* capsule pose and velocity (from the localizer, n
    ĥ_a = normalize((1−w) d̂ + w v̂): it follows the actual motion when the capsule moves (round
    a bend) and the axis when it does not. Backward motion relative to d̂ gives w = 0.
 2. **Speed governor.** Above v_max the lead angle β falls, below v_slow it rises, at a rate.
+   Under CRMA the lean is not what drives the capsule: the spin screws it along whatever β
+   is, so above v_max the spin rate falls too (a fraction of the strategy's, at its own
+   rate), and it comes back at that rate once the capsule is at or below v_max.
 3. **Stall.** If v_h stays below the stall speed for the stall time, β rises by a step (up to
    β_max); once at β_max, the heading is swept ±15° (alternating) about the vertical, a new
    offset every stall time, until the capsule moves again, when the sweep ends.
@@ -21,7 +24,7 @@ Each step takes the *estimated* capsule pose and velocity (from the localizer, n
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -60,6 +63,10 @@ class PropulsionSettings:
     governor_rate_deg_s: float = 2.0
     """[A] rate at which the governor changes β, deg/s: slow next to the stall step, so the
     steps dominate recovery and the governor only trims."""
+    spin_governor_rate_per_s: float = 0.1
+    """[A] under CRMA, the share of the strategy's spin rate the governor takes off per second
+    above v_max (and gives back at or below it): the whole spin in 10 s, the time the lean
+    takes from 30° to 10° at its own rate."""
     stall_speed_mm_s: float = 0.5
     """[A] ref §6: the capsule counts as stalled below 0.5 mm/s along the travel direction..."""
     stall_time_s: float = 2.0
@@ -90,6 +97,7 @@ class PropulsionSettings:
                 "v_max_mm_s",
                 "v_slow_mm_s",
                 "governor_rate_deg_s",
+                "spin_governor_rate_per_s",
                 "stall_time_s",
                 "max_actuator_speed_mm_s",
                 "max_step_gap_s",
@@ -127,6 +135,8 @@ class PropulsionStep:
     speed_along_m_s: float
     """v_h, m/s."""
     sweep_offset_rad: float
+    spin_fraction: float = 1.0
+    """The share of the strategy's spin rate commanded (CRMA; 1 for the other methods)."""
 
 
 def _limit_step(previous: FloatArray, desired: FloatArray, max_step_m: float) -> FloatArray:
@@ -188,6 +198,7 @@ class AutomaticPropulsion:
         self._sweep_index = 0
         self._last_t: float | None = None
         self._moment_sign: int | None = None
+        self._spin_fraction = 1.0
 
     @property
     def state(self) -> PropulsionState:
@@ -284,6 +295,11 @@ class AutomaticPropulsion:
             self._beta = max(self._beta_min, self._beta - rate)
         elif v_h < 1e-3 * cfg.v_slow_mm_s:
             self._beta = min(self._beta_max, self._beta + rate)
+        spin_rate = cfg.spin_governor_rate_per_s * dt
+        if v_h > 1e-3 * cfg.v_max_mm_s:
+            self._spin_fraction = max(0.0, self._spin_fraction - spin_rate)
+        else:
+            self._spin_fraction = min(1.0, self._spin_fraction + spin_rate)
 
         # 3. stall detection and recovery
         if v_h >= 1e-3 * cfg.stall_speed_mm_s:
@@ -317,6 +333,10 @@ class AutomaticPropulsion:
             t_s, p_c, travel, moment_dir, center, moment_sign_hint=self._moment_sign
         )
         self._moment_sign = command.moment_sign
+        spin_fraction = 1.0
+        if command.motor_mode == "speed":
+            spin_fraction = self._spin_fraction
+            command = replace(command, motor_target=command.motor_target * spin_fraction)
         return PropulsionStep(
             command=command,
             state=self._state,
@@ -325,4 +345,5 @@ class AutomaticPropulsion:
             travel_dir=travel,
             speed_along_m_s=v_h,
             sweep_offset_rad=offset,
+            spin_fraction=spin_fraction,
         )

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from algorithms.actuation import field_rotation_axis
+from algorithms.actuation_force import ActuationStrategy
 from algorithms.propulsion import AutomaticPropulsion, PropulsionSettings, PropulsionStep
 
 X = np.array([1.0, 0.0, 0.0])
@@ -232,6 +233,48 @@ def test_the_governor_lowers_the_lean_above_the_speed_cap_down_to_its_floor() ->
     np.testing.assert_allclose(betas, expected, rtol=0.0, atol=1e-9)
     assert betas[-1] == pytest.approx(cfg.min_lead_angle_deg, abs=1e-12)
     assert ap.state == "propel"
+
+
+@pytest.mark.parametrize("kind", ["CRMA", "RRMA"])
+def test_under_crma_the_speed_cap_also_takes_the_spin_down_and_gives_it_back(kind: str) -> None:
+    """The screw drives a CRMA capsule whatever the lean: above v_max the governor takes the
+    spin down at its rate (to none at all), and at or below v_max gives it back at the same
+    rate. RRMA's rocking (an angle) is the strategy's, untouched."""
+    strategy = ActuationStrategy(kind=kind)  # type: ignore[arg-type]
+    cfg = PropulsionSettings(strategy=strategy)
+    ap = AutomaticPropulsion(X, settings=cfg)
+    dt = 1.0 / RATE_HZ
+    per_step = cfg.spin_governor_rate_per_s * dt
+    p = np.array([0.0, 0.0, 0.08])
+    fast, cruising = 1.5e-3 * cfg.v_max_mm_s * X, 0.5e-3 * cfg.v_max_mm_s * X
+    # 12 s fast (the spin is gone after 10 s), then 12 s at half the cap.
+    speeds = [fast] * int(12 * RATE_HZ) + [cruising] * int(12 * RATE_HZ)
+    fractions, targets, expected_targets = [], [], []
+    for k, v in enumerate(speeds):
+        t = k * dt
+        step = ap.step(t, p, np.array([0.0, 0.0, 1.0]), X, v)
+        fractions.append(step.spin_fraction)
+        targets.append(step.command.motor_target)
+        # What the strategy alone commands for the same placement.
+        alone = strategy.command(t, p, X, np.array([0.0, 0.0, 1.0]), step.command.center_m)
+        expected_targets.append(alone.motor_target)
+        p = p + v * dt
+    if kind == "RRMA":
+        assert fractions == [1.0] * len(speeds)
+        np.testing.assert_allclose(targets, expected_targets, rtol=0.0, atol=1e-12)
+        return
+    slow_down = int(12 * RATE_HZ)
+    expected = np.concatenate(
+        [
+            np.maximum(1.0 - per_step * np.arange(slow_down), 0.0),
+            np.minimum(per_step * np.arange(1, len(speeds) - slow_down + 1), 1.0),
+        ]
+    )
+    # Floating point: sums of a few hundred steps.
+    np.testing.assert_allclose(fractions, expected, rtol=0.0, atol=1e-9)
+    assert fractions[slow_down - 1] == 0.0 and fractions[-1] == 1.0
+    full_spin = 2.0 * math.pi * strategy.crma_frequency_hz
+    np.testing.assert_allclose(targets, full_spin * np.asarray(fractions), rtol=1e-12)
 
 
 def test_a_near_vertical_velocity_leans_along_the_travel_not_sideways() -> None:
