@@ -18,6 +18,7 @@ from scipy.spatial.transform import Rotation
 from algorithms.constants import MU0
 from algorithms.localization import (
     ArrayModel,
+    Estimate,
     PoseState,
     Status,
     Tracker,
@@ -182,6 +183,14 @@ def _run(tracker: Tracker, scene: Scene, B: np.ndarray, usable: np.ndarray | Non
     return out
 
 
+def _frame(tracker: Tracker, scene: Scene, k: int, B_k: np.ndarray) -> Estimate:
+    """The tracker's estimate from frame ``k`` of ``scene`` read as ``B_k`` (80, 3), T, with
+    every sensor usable and the scene's actuator reports."""
+    return tracker.update(
+        scene.t[k], B_k, np.ones(80, dtype=bool), scene.reported_center[k], scene.reported_moment[k]
+    )
+
+
 def test_a_rolling_moving_capsule_is_tracked_on_the_subarray(scene: Scene) -> None:
     tracker = Tracker(scene.model)
     estimates = _run(tracker, scene, scene.noisy(0))
@@ -329,13 +338,7 @@ def test_data_with_no_capsule_is_lost_with_no_made_up_pose(scene: Scene) -> None
     searched = 0
     for k in range(10):
         B = no_capsule[k] + rng.normal(0.0, NOISE_T, (80, 3))
-        e = tracker.update(
-            scene.t[k],
-            B,
-            np.ones(80, dtype=bool),
-            scene.reported_center[k],
-            scene.reported_moment[k],
-        )
+        e = _frame(tracker, scene, k, B)
         assert e.status is Status.LOST
         assert e.quality == 0.0
         assert np.all(np.isnan(e.position_m)) and e.heading is None
@@ -395,13 +398,7 @@ def test_a_jump_faster_than_the_capsule_can_move_is_refused_even_if_it_fits(
     tracker = Tracker(scene.model)
     frames = [*range(20), *range(26, 40)]  # frames 20–25 never arrive
     for k in frames:
-        e = tracker.update(
-            scene.t[k],
-            B[k],
-            np.ones(80, dtype=bool),
-            scene.reported_center[k],
-            scene.reported_moment[k],
-        )
+        e = _frame(tracker, scene, k, B[k])
         assert e.status is (Status.INITIALISED if k == 0 else Status.TRACKING), (k, e.failure)
 
 
@@ -468,13 +465,7 @@ def test_after_a_gap_the_subarray_is_where_the_capsule_has_moved_to() -> None:
     B[resume:, faulty] += 300e-6
     tracker = Tracker(scene.model)
     for k in [*range(20), *range(resume, 180)]:
-        e = tracker.update(
-            scene.t[k],
-            B[k],
-            np.ones(80, dtype=bool),
-            scene.reported_center[k],
-            scene.reported_moment[k],
-        )
+        e = _frame(tracker, scene, k, B[k])
         assert e.status in (Status.INITIALISED, Status.TRACKING), (k, e.failure)
         assert np.linalg.norm(e.position_m - scene.capsule[k]) < scene.tolerance_m(k)
 
