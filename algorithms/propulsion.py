@@ -291,15 +291,14 @@ class AutomaticPropulsion:
 
         # 2. speed governor
         rate = math.radians(cfg.governor_rate_deg_s) * dt
-        if v_h > 1e-3 * cfg.v_max_mm_s:
-            self._beta = max(self._beta_min, self._beta - rate)
-        elif v_h < 1e-3 * cfg.v_slow_mm_s:
-            self._beta = min(self._beta_max, self._beta + rate)
         spin_rate = cfg.spin_governor_rate_per_s * dt
         if v_h > 1e-3 * cfg.v_max_mm_s:
+            self._beta = max(self._beta_min, self._beta - rate)
             self._spin_fraction = max(0.0, self._spin_fraction - spin_rate)
         else:
             self._spin_fraction = min(1.0, self._spin_fraction + spin_rate)
+            if v_h < 1e-3 * cfg.v_slow_mm_s:
+                self._beta = min(self._beta_max, self._beta + rate)
 
         # 3. stall detection and recovery
         if v_h >= 1e-3 * cfg.stall_speed_mm_s:

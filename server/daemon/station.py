@@ -1328,9 +1328,9 @@ class Station:
     def _registration_ended(self, task: asyncio.Task[None]) -> None:
         """A procedure that failed after its own handling (its stop, the fresh track, its
         event) would end unheard, as a task exception nobody retrieves: a fault, said."""
-        if task.cancelled() or task.exception() is None or self.shutting_down:
+        error = None if task.cancelled() else task.exception()
+        if error is None or self.shutting_down:
             return
-        error = task.exception()
         log.error("registration ended with an error", exc_info=error)
         reason = f"registration ended with an error: {type(error).__name__}: {error}"
         self._registration_stop = asyncio.get_running_loop().create_task(
