@@ -66,11 +66,14 @@ async def test_a_whole_examination_over_http_and_websocket(tmp_path: Path, motor
             start_x = float(tube.sample(0.0).point[0])
 
             # The physician ends the insertion when the capsule is well into the tube: here,
-            # when the ESTIMATE (what the UI shows) has come 30 mm.
+            # when the ESTIMATE has come 30 mm: one the station navigates by (tracked, of the
+            # quality it needs), as the insertion records only those. A frame below that
+            # quality is shown but neither steered by nor recorded, and once it alone
+            # crossed the mark the recording's end was checked against a pose it never held.
             t_start = station.clock.now()
 
             def advanced() -> bool:
-                est = station.estimate
+                est = station._usable_estimate()
                 long_enough = station.clock.now() - t_start > 3.0  # path samples at 20 Hz
                 return long_enough and est is not None and est.position_m[0] > start_x + 0.03
 
@@ -87,7 +90,11 @@ async def test_a_whole_examination_over_http_and_websocket(tmp_path: Path, motor
             times, points = np.asarray(recorded["t_s"]), np.asarray(recorded["points_m"])
             assert len(times) > 20 and points.shape == (len(times), 3)
             assert np.all(np.diff(times) > 0.0)
-            assert points[-1, 0] > start_x + 0.02
+            assert points[-1, 0] > start_x + 0.02, (
+                f"the recording ends at x {points[-1, 0] * 1e3:.2f} mm (t {times[-1]:.2f} s), "
+                f"the estimate crossed at {est_x * 1e3:.2f} mm, the truth {true_x * 1e3:.2f} mm, "
+                f"start {start_x * 1e3:.2f} mm, clock {station.clock.now():.2f} s"
+            )
             await action("finish_insertion")
             await action("generate_path")
             path = (await http.get("/api/path")).json()
